@@ -1,0 +1,1 @@
+"""Cloud worker pool: UDP front, bind table, DDPC workers and their numerics."""

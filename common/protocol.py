@@ -1,0 +1,507 @@
+"""Wire protocol between edge daemons and the cloud pool (sans-I/O).
+
+Every datagram is::
+
+    header (20 bytes) | payload (type-specific, fixed layout) | tag (16 bytes)
+
+all integers big-endian. The tag is the first 16 bytes of
+HMAC-SHA256(key, header || payload), compared with :func:`hmac.compare_digest`.
+``docs/protocol.md`` documents every byte.
+
+Decoding never raises: :func:`open_datagram` returns either a :class:`Packet`
+or a :class:`Drop` carrying a :class:`DropReason`. Encoding a message that
+violates the protocol (NaN, a horizon that does not fit) is a bug on our side
+and raises :class:`ValueError`.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import hmac
+import ipaddress
+import math
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+MAGIC = b"DP"
+VERSION = 1
+#: No datagram is larger than this (keeps clear of IPv6's 1280-byte minimum MTU).
+MAX_DATAGRAM = 1200
+TAG_LEN = 16
+
+_HEADER = struct.Struct("!2sBBBBIQH")
+HEADER_LEN = _HEADER.size  # 20
+
+
+class MsgType(enum.IntEnum):
+    """Message type byte."""
+
+    HELLO = 1
+    BIND_REPLY = 2
+    SAMPLE = 3
+    CONTROL = 4
+    KEEPALIVE = 5
+    GOODBYE = 6
+    REJECT = 7
+
+
+class Direction(enum.IntEnum):
+    """Which way a packet travels; authenticated, so a packet cannot be reflected."""
+
+    UP = 0  # edge -> cloud
+    DOWN = 1  # cloud -> edge
+
+
+class Mode(enum.IntEnum):
+    """Who is in control of a plant."""
+
+    PID = 0  # cloud bootstrap PID (collecting the first 2N+j samples)
+    DDPC = 1  # cloud data-driven predictive control
+    FALLBACK = 2  # the edge's local safe controller
+    HOLD = 3  # nothing yet: the edge holds the safe command
+
+
+class Source(enum.IntEnum):
+    """Where the edge's applied input came from at a tick."""
+
+    FRESH = 0  # element of a sequence that arrived since the last tick
+    CONTINUED = 1  # walking along the newest sequence through losses
+    EXHAUSTED = 2  # past the end of the newest sequence
+    NONE = 3  # no sequence applied (fallback or hold)
+
+
+class RejectReason(enum.IntEnum):
+    """Why the cloud refuses an authenticated HELLO or sample."""
+
+    UNKNOWN_NODE = 1
+    BAD_PARAMS = 2
+    DRAINING = 3
+    OVERLOADED = 4
+
+
+class DropReason(enum.Enum):
+    """Why an incoming datagram was dropped (each one is counted)."""
+
+    TRUNCATED = "truncated"
+    OVERSIZED = "oversized"
+    BAD_MAGIC = "bad_magic"
+    BAD_VERSION = "bad_version"
+    BAD_TYPE = "bad_type"
+    BAD_DIRECTION = "bad_direction"
+    BAD_LENGTH = "bad_length"
+    UNKNOWN_KEY = "unknown_key"
+    BAD_TAG = "bad_tag"
+    OUT_OF_RANGE = "out_of_range"
+    REPLAYED = "replayed"
+    STALE = "stale"
+    UNBOUND = "unbound"
+    WRONG_PEER = "wrong_peer"
+    RATE_LIMITED = "rate_limited"
+
+
+@dataclass(frozen=True, slots=True)
+class NetTuple:
+    """A network tuple (host, port), as the paper defines it."""
+
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        return f"[{self.host}]:{self.port}" if ":" in self.host else f"{self.host}:{self.port}"
+
+    def pack(self) -> bytes:
+        """18 bytes: the address as IPv6 (IPv4-mapped for IPv4), then the port."""
+        addr = ipaddress.ip_address(self.host)
+        if isinstance(addr, ipaddress.IPv4Address):
+            addr = ipaddress.IPv6Address(b"\x00" * 10 + b"\xff\xff" + addr.packed)
+        if not 0 <= self.port <= 0xFFFF:
+            raise ValueError(f"port {self.port} out of range 0..65535")
+        return addr.packed + struct.pack("!H", self.port)
+
+    @classmethod
+    def unpack(cls, raw: bytes) -> NetTuple:
+        addr = ipaddress.IPv6Address(raw[:16])
+        mapped = addr.ipv4_mapped
+        host = str(mapped) if mapped is not None else str(addr)
+        (port,) = struct.unpack("!H", raw[16:18])
+        return cls(host, port)
+
+
+# --- messages -----------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Hello:
+    """Bind request from the edge (Algorithm 3, step 1)."""
+
+    node_id: int
+    internal: NetTuple  # the edge's own (pre-NAT) tuple
+    sample_period_us: int
+    software: str  # at most 16 bytes of UTF-8
+
+
+@dataclass(frozen=True, slots=True)
+class BindReply:
+    """Bind acknowledgement: the mapped tuple the cloud observed, as STUN does."""
+
+    mapped: NetTuple
+    lifetime_s: int
+    horizon: int  # N
+    columns: int  # j
+    sample_period_us: int
+    lam: float
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """Uplink sample of tick k, with the edge's own figures for telemetry."""
+
+    k: int
+    t_send_ns: int  # edge monotonic clock
+    u: float  # input applied at tick k
+    y: float  # output measured at tick k, before u(k) acted
+    delay_us: int  # last measured total delay, -1 if none yet
+    tau: int  # element index applied at tick k, -1 if none
+    losses: int  # cumulative ticks without a fresh sequence
+    jitter_us: int  # this tick's lateness against its deadline
+    serial_rtt_us: int  # last drive round trip, -1 if none
+    mode: Mode
+    source: Source
+
+
+@dataclass(frozen=True, slots=True)
+class Control:
+    """Downlink control sequence u_f for ticks k0 .. k0+N-1 where k0 = k + 1."""
+
+    k: int  # echo of the sample index this answers
+    t_edge_send_ns: int  # echo of Sample.t_send_ns
+    t_cloud_recv_ns: int  # cloud clock
+    t_cloud_send_ns: int  # cloud clock
+    mode: Mode
+    late: bool  # computed after it could still be applied in full
+    values: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Keepalive:
+    t_send_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class Goodbye:
+    reason: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Reject:
+    reason: RejectReason
+
+
+Message = Hello | BindReply | Sample | Control | Keepalive | Goodbye | Reject
+
+
+@dataclass(frozen=True, slots=True)
+class Packet:
+    """An authenticated, well-formed datagram."""
+
+    key_id: int
+    counter: int
+    direction: Direction
+    message: Message
+
+
+@dataclass(frozen=True, slots=True)
+class Drop:
+    """A datagram that was refused; ``key_id`` is set once the header parsed."""
+
+    reason: DropReason
+    key_id: int | None = None
+
+
+# --- payload layouts ------------------------------------------------------------
+
+_HELLO = struct.Struct("!I18sI16s")
+_BIND_REPLY = struct.Struct("!18sHHHId")
+_SAMPLE = struct.Struct("!QQddiiIiiBB")
+_CONTROL_HEAD = struct.Struct("!QQQQBBH")
+_KEEPALIVE = struct.Struct("!Q")
+_GOODBYE = struct.Struct("!B")
+_REJECT = struct.Struct("!H")
+
+#: Largest horizon N whose control datagram fits in :data:`MAX_DATAGRAM`.
+MAX_HORIZON = (MAX_DATAGRAM - HEADER_LEN - _CONTROL_HEAD.size - TAG_LEN) // 8
+
+_TYPE_OF: dict[type, MsgType] = {
+    Hello: MsgType.HELLO,
+    BindReply: MsgType.BIND_REPLY,
+    Sample: MsgType.SAMPLE,
+    Control: MsgType.CONTROL,
+    Keepalive: MsgType.KEEPALIVE,
+    Goodbye: MsgType.GOODBYE,
+    Reject: MsgType.REJECT,
+}
+# Which directions each type may travel.
+_ALLOWED: dict[MsgType, frozenset[Direction]] = {
+    MsgType.HELLO: frozenset({Direction.UP}),
+    MsgType.BIND_REPLY: frozenset({Direction.DOWN}),
+    MsgType.SAMPLE: frozenset({Direction.UP}),
+    MsgType.CONTROL: frozenset({Direction.DOWN}),
+    MsgType.KEEPALIVE: frozenset({Direction.UP, Direction.DOWN}),
+    MsgType.GOODBYE: frozenset({Direction.UP, Direction.DOWN}),
+    MsgType.REJECT: frozenset({Direction.DOWN}),
+}
+
+_U32 = 0xFFFF_FFFF
+_U64 = 0xFFFF_FFFF_FFFF_FFFF
+
+
+class _BadPayload(Exception):
+    """Internal: a payload that parsed structurally but holds bad values."""
+
+    def __init__(self, reason: DropReason) -> None:
+        super().__init__(reason.value)
+        self.reason = reason
+
+
+def check_horizon(horizon: int) -> None:
+    """Refuse a horizon whose control datagram would not fit.
+
+    Raises
+    ------
+    ValueError
+        If ``horizon`` is outside ``1 .. MAX_HORIZON``.
+    """
+    if not 1 <= horizon <= MAX_HORIZON:
+        raise ValueError(
+            f"horizon N={horizon} does not fit one datagram: allowed 1..{MAX_HORIZON} "
+            f"({MAX_DATAGRAM}-byte limit, 8 bytes per element)"
+        )
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _encode_payload(msg: Message) -> bytes:
+    match msg:
+        case Hello():
+            software = msg.software.encode()
+            if len(software) > 16:
+                raise ValueError("software version longer than 16 bytes")
+            return _HELLO.pack(msg.node_id, msg.internal.pack(), msg.sample_period_us, software)
+        case BindReply():
+            if not _finite(msg.lam):
+                raise ValueError("lambda must be finite")
+            return _BIND_REPLY.pack(
+                msg.mapped.pack(),
+                msg.lifetime_s,
+                msg.horizon,
+                msg.columns,
+                msg.sample_period_us,
+                msg.lam,
+            )
+        case Sample():
+            if not _finite(msg.u, msg.y):
+                raise ValueError("u and y must be finite")
+            return _SAMPLE.pack(
+                msg.k,
+                msg.t_send_ns,
+                msg.u,
+                msg.y,
+                msg.delay_us,
+                msg.tau,
+                msg.losses,
+                msg.jitter_us,
+                msg.serial_rtt_us,
+                msg.mode,
+                msg.source,
+            )
+        case Control():
+            check_horizon(len(msg.values))
+            if not _finite(*msg.values):
+                raise ValueError("control values must be finite")
+            head = _CONTROL_HEAD.pack(
+                msg.k,
+                msg.t_edge_send_ns,
+                msg.t_cloud_recv_ns,
+                msg.t_cloud_send_ns,
+                msg.mode,
+                int(msg.late),
+                len(msg.values),
+            )
+            return head + struct.pack(f"!{len(msg.values)}d", *msg.values)
+        case Keepalive():
+            return _KEEPALIVE.pack(msg.t_send_ns)
+        case Goodbye():
+            return _GOODBYE.pack(msg.reason)
+        case Reject():
+            return _REJECT.pack(msg.reason)
+    raise TypeError(f"not a protocol message: {msg!r}")
+
+
+def _decode_payload(msg_type: MsgType, payload: bytes) -> Message:
+    """Decode a payload whose length was already checked by the caller."""
+    if msg_type is MsgType.HELLO:
+        node_id, internal, period, software = _HELLO.unpack(payload)
+        if period == 0:
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        try:
+            name = software.rstrip(b"\x00").decode()
+        except UnicodeDecodeError:
+            raise _BadPayload(DropReason.OUT_OF_RANGE) from None
+        return Hello(node_id, NetTuple.unpack(internal), period, name)
+    if msg_type is MsgType.BIND_REPLY:
+        mapped, lifetime, horizon, columns, period, lam = _BIND_REPLY.unpack(payload)
+        if not (_finite(lam) and lam >= 0 and 1 <= horizon <= MAX_HORIZON and period > 0):
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        return BindReply(NetTuple.unpack(mapped), lifetime, horizon, columns, period, lam)
+    if msg_type is MsgType.SAMPLE:
+        k, t_send, u, y, delay, tau, losses, jitter, rtt, mode, source = _SAMPLE.unpack(payload)
+        if not _finite(u, y) or mode not in Mode._value2member_map_:
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        if source not in Source._value2member_map_:
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        return Sample(k, t_send, u, y, delay, tau, losses, jitter, rtt, Mode(mode), Source(source))
+    if msg_type is MsgType.CONTROL:
+        k, t_send, t_recv, t_out, mode, late, horizon = _CONTROL_HEAD.unpack_from(payload)
+        if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode not in Mode._value2member_map_:
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        if len(payload) != _CONTROL_HEAD.size + 8 * horizon:
+            raise _BadPayload(DropReason.BAD_LENGTH)
+        values = struct.unpack_from(f"!{horizon}d", payload, _CONTROL_HEAD.size)
+        if not _finite(*values):
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        return Control(k, t_send, t_recv, t_out, Mode(mode), bool(late), values)
+    if msg_type is MsgType.KEEPALIVE:
+        return Keepalive(*_KEEPALIVE.unpack(payload))
+    if msg_type is MsgType.GOODBYE:
+        return Goodbye(*_GOODBYE.unpack(payload))
+    (reason,) = _REJECT.unpack(payload)
+    if reason not in RejectReason._value2member_map_:
+        raise _BadPayload(DropReason.OUT_OF_RANGE)
+    return Reject(RejectReason(reason))
+
+
+def _payload_length_ok(msg_type: MsgType, length: int) -> bool:
+    fixed = {
+        MsgType.HELLO: _HELLO.size,
+        MsgType.BIND_REPLY: _BIND_REPLY.size,
+        MsgType.SAMPLE: _SAMPLE.size,
+        MsgType.KEEPALIVE: _KEEPALIVE.size,
+        MsgType.GOODBYE: _GOODBYE.size,
+        MsgType.REJECT: _REJECT.size,
+    }
+    if msg_type is MsgType.CONTROL:
+        extra = length - _CONTROL_HEAD.size
+        return extra >= 8 and extra % 8 == 0
+    return length == fixed[msg_type]
+
+
+def _tag(key: bytes, signed: bytes) -> bytes:
+    return hmac.new(key, signed, hashlib.sha256).digest()[:TAG_LEN]
+
+
+def seal(msg: Message, *, key_id: int, counter: int, key: bytes, direction: Direction) -> bytes:
+    """Encode and authenticate one message.
+
+    Parameters
+    ----------
+    msg
+        The message.
+    key_id
+        Identifies the per-node key (32-bit).
+    counter
+        This direction's packet counter (64-bit, strictly increasing per sender).
+    key
+        The per-node secret.
+    direction
+        Which way the packet travels; must be allowed for the message type.
+
+    Returns
+    -------
+    bytes
+        The datagram, at most :data:`MAX_DATAGRAM` bytes.
+    """
+    msg_type = _TYPE_OF[type(msg)]
+    if direction not in _ALLOWED[msg_type]:
+        raise ValueError(f"{msg_type.name} cannot travel {direction.name}")
+    if not (0 <= key_id <= _U32 and 0 <= counter <= _U64):
+        raise ValueError("key_id or counter out of range")
+    payload = _encode_payload(msg)
+    header = _HEADER.pack(MAGIC, VERSION, msg_type, direction, 0, key_id, counter, len(payload))
+    signed = header + payload
+    return signed + _tag(key, signed)
+
+
+def peek_key_id(datagram: bytes) -> int | Drop:
+    """Check a datagram's structure (no auth) and return its key id.
+
+    This is the cheap part done before any HMAC, so that garbage is dropped
+    without cost and the caller can rate-limit before authenticating.
+    """
+    if len(datagram) > MAX_DATAGRAM:
+        return Drop(DropReason.OVERSIZED)
+    if len(datagram) < HEADER_LEN + TAG_LEN:
+        return Drop(DropReason.TRUNCATED)
+    magic, version, msg_type, direction, _reserved, key_id, _counter, length = _HEADER.unpack_from(
+        datagram
+    )
+    if magic != MAGIC:
+        return Drop(DropReason.BAD_MAGIC)
+    if version != VERSION:
+        return Drop(DropReason.BAD_VERSION, key_id)
+    if msg_type not in MsgType._value2member_map_:
+        return Drop(DropReason.BAD_TYPE, key_id)
+    if direction not in Direction._value2member_map_:
+        return Drop(DropReason.BAD_DIRECTION, key_id)
+    if direction not in _ALLOWED[MsgType(msg_type)]:
+        return Drop(DropReason.BAD_DIRECTION, key_id)
+    if HEADER_LEN + length + TAG_LEN != len(datagram):
+        return Drop(DropReason.BAD_LENGTH, key_id)
+    if not _payload_length_ok(MsgType(msg_type), length):
+        return Drop(DropReason.BAD_LENGTH, key_id)
+    return int(key_id)
+
+
+def open_datagram(datagram: bytes, keys: Mapping[int, bytes], expect: Direction) -> Packet | Drop:
+    """Parse and authenticate a datagram. Never raises.
+
+    Parameters
+    ----------
+    datagram
+        Raw bytes as received.
+    keys
+        Key id to secret.
+    expect
+        The direction this receiver accepts (edges accept DOWN, the cloud UP).
+
+    Returns
+    -------
+    Packet or Drop
+        The authenticated message, or why it was dropped. Replay is not checked
+        here: that is the receiver's :class:`common.replay.ReplayWindow`.
+    """
+    peeked = peek_key_id(datagram)
+    if isinstance(peeked, Drop):
+        return peeked
+    key_id = peeked
+    _, _, msg_type, direction, _, _, counter, length = _HEADER.unpack_from(datagram)
+    if direction != expect:
+        return Drop(DropReason.BAD_DIRECTION, key_id)
+    key = keys.get(key_id)
+    if key is None:
+        return Drop(DropReason.UNKNOWN_KEY, key_id)
+    signed = datagram[: HEADER_LEN + length]
+    if not hmac.compare_digest(_tag(key, signed), datagram[HEADER_LEN + length :]):
+        return Drop(DropReason.BAD_TAG, key_id)
+    try:
+        message = _decode_payload(MsgType(msg_type), datagram[HEADER_LEN : HEADER_LEN + length])
+    except _BadPayload as bad:
+        return Drop(bad.reason, key_id)
+    except (struct.error, ValueError):
+        # An authenticated peer sent a structurally wrong payload (e.g. a bad
+        # address): still their bad input, not ours.
+        return Drop(DropReason.OUT_OF_RANGE, key_id)
+    return Packet(key_id, counter, Direction(direction), message)

@@ -1,0 +1,1 @@
+"""Telemetry to Rerun: recordings, live viewer and delay analysis."""
