@@ -169,6 +169,10 @@ class Sample:
     serial_rtt_us: int  # last drive round trip, -1 if none
     mode: Mode
     source: Source
+    #: Index k of the sample whose CONTROL reply ``delay_us`` was measured on,
+    #: -1 if none yet (then 0 <= answered_k <= k): with that sample's
+    #: ``t_send_ns`` and the cloud stamps of that CONTROL it gives all four stamps.
+    answered_k: int = -1
 
 
 @dataclass(frozen=True, slots=True)
@@ -224,7 +228,7 @@ class Drop:
 
 _HELLO = struct.Struct("!I18sI16s")
 _BIND_REPLY = struct.Struct("!18sHHHId")
-_SAMPLE = struct.Struct("!QQddiiIiiBB")
+_SAMPLE = struct.Struct("!QQddiiIiiBBq")
 _CONTROL_HEAD = struct.Struct("!QQQQBBH")
 _KEEPALIVE = struct.Struct("!Q")
 _GOODBYE = struct.Struct("!B")
@@ -284,16 +288,27 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _answered_k_ok(k: int, answered_k: int) -> bool:
+    """A SAMPLE's ``answered_k``: -1 (no reply measured yet) or an index 0..k."""
+    return answered_k == -1 or 0 <= answered_k <= k
+
+
 def _encode_payload(msg: Message) -> bytes:
     match msg:
         case Hello():
             software = msg.software.encode()
-            if len(software) > 16:
-                raise ValueError("software version longer than 16 bytes")
+            # NUL is the padding: a name holding one would not come back intact.
+            if len(software) > 16 or b"\x00" in software:
+                raise ValueError("software version must be at most 16 bytes of UTF-8, no NUL")
+            if msg.sample_period_us == 0:
+                raise ValueError("sample period must be positive")
             return _HELLO.pack(msg.node_id, msg.internal.pack(), msg.sample_period_us, software)
         case BindReply():
-            if not _finite(msg.lam):
-                raise ValueError("lambda must be finite")
+            check_horizon(msg.horizon)
+            if not (_finite(msg.lam) and msg.lam >= 0):
+                raise ValueError("lambda must be finite and non-negative")
+            if msg.sample_period_us == 0:
+                raise ValueError("sample period must be positive")
             return _BIND_REPLY.pack(
                 msg.mapped.pack(),
                 msg.lifetime_s,
@@ -305,6 +320,8 @@ def _encode_payload(msg: Message) -> bytes:
         case Sample():
             if not _finite(msg.u, msg.y):
                 raise ValueError("u and y must be finite")
+            if not _answered_k_ok(msg.k, msg.answered_k):
+                raise ValueError(f"answered_k={msg.answered_k} must be -1 or 0..k (k={msg.k})")
             return _SAMPLE.pack(
                 msg.k,
                 msg.t_send_ns,
@@ -317,6 +334,7 @@ def _encode_payload(msg: Message) -> bytes:
                 msg.serial_rtt_us,
                 msg.mode,
                 msg.source,
+                msg.answered_k,
             )
         case Control():
             check_horizon(len(msg.values))
@@ -347,8 +365,11 @@ def _decode_payload(msg_type: MsgType, payload: bytes) -> Message:
         node_id, internal, period, software = _HELLO.unpack(payload)
         if period == 0:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
+        raw_name = software.rstrip(b"\x00")
+        if b"\x00" in raw_name:
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
         try:
-            name = software.rstrip(b"\x00").decode()
+            name = raw_name.decode()
         except UnicodeDecodeError:
             raise _BadPayload(DropReason.OUT_OF_RANGE) from None
         return Hello(node_id, NetTuple.unpack(internal), period, name)
@@ -358,12 +379,16 @@ def _decode_payload(msg_type: MsgType, payload: bytes) -> Message:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         return BindReply(NetTuple.unpack(mapped), lifetime, horizon, columns, period, lam)
     if msg_type is MsgType.SAMPLE:
-        k, t_send, u, y, delay, tau, losses, jitter, rtt, mode, source = _SAMPLE.unpack(payload)
+        k, t_send, u, y, delay, tau, losses, jitter, rtt, mode, source, answered = _SAMPLE.unpack(
+            payload
+        )
         if not _finite(u, y) or mode not in Mode._value2member_map_:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
-        if source not in Source._value2member_map_:
+        if source not in Source._value2member_map_ or not _answered_k_ok(k, answered):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
-        return Sample(k, t_send, u, y, delay, tau, losses, jitter, rtt, Mode(mode), Source(source))
+        return Sample(
+            k, t_send, u, y, delay, tau, losses, jitter, rtt, Mode(mode), Source(source), answered
+        )
     if msg_type is MsgType.CONTROL:
         k, t_send, t_recv, t_out, mode, late, horizon = _CONTROL_HEAD.unpack_from(payload)
         if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode not in Mode._value2member_map_:
@@ -423,13 +448,28 @@ def seal(msg: Message, *, key_id: int, counter: int, key: bytes, direction: Dire
     -------
     bytes
         The datagram, at most :data:`MAX_DATAGRAM` bytes.
+
+    Raises
+    ------
+    ValueError
+        If the message or a header field violates the protocol (NaN or Inf, a
+        horizon outside ``1 .. MAX_HORIZON``, a field outside its wire range, a
+        direction the type may not travel).
+    TypeError
+        If ``msg`` is not a protocol message.
     """
-    msg_type = _TYPE_OF[type(msg)]
+    msg_type = _TYPE_OF.get(type(msg))
+    if msg_type is None:
+        raise TypeError(f"not a protocol message: {msg!r}")
     if direction not in _ALLOWED[msg_type]:
         raise ValueError(f"{msg_type.name} cannot travel {direction.name}")
     if not (0 <= key_id <= _U32 and 0 <= counter <= _U64):
         raise ValueError("key_id or counter out of range")
-    payload = _encode_payload(msg)
+    try:
+        payload = _encode_payload(msg)
+    except struct.error as exc:
+        # A field outside its wire range (e.g. a negative k) is our bug: one error type.
+        raise ValueError(f"{msg_type.name} field out of range: {exc}") from exc
     header = _HEADER.pack(MAGIC, VERSION, msg_type, direction, 0, key_id, counter, len(payload))
     signed = header + payload
     return signed + _tag(key, signed)

@@ -1,0 +1,1041 @@
+"""Configuration files of the edge daemon and the cloud pool (TOML, stdlib only).
+
+The schema is the dataclasses below: each TOML key is a dataclass field whose
+metadata holds a field spec (type, allowed range, meaning). One generic reader,
+:func:`_build`, walks a TOML table against a dataclass, so every key is checked
+the same way:
+
+* an unknown key, a wrong type, an out-of-range value or a missing required
+  key raises one :class:`ConfigError` naming the file, the dotted key
+  (``nodes[2].horizon``, array indices counted from 0 in file order) and what
+  is allowed;
+* paths are relative to the directory of the configuration file;
+* secrets live in key files (see :func:`load_key`), read when the
+  configuration is loaded so a bad key stops the daemon at start.
+
+:func:`reference_markdown` renders the same specs as the key reference of
+``docs/configuration.md`` (a test keeps the two identical).
+"""
+
+from __future__ import annotations
+
+import abc
+import ipaddress
+import math
+import os
+import re
+import stat
+import tomllib
+from collections.abc import Callable, Iterator
+from dataclasses import MISSING, dataclass, field, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from common import defaults
+from common.compensator import ActuatorLimits, CompensatorPolicy
+from common.pid import PidParams
+from common.protocol import MAX_HORIZON, check_horizon
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+#: Shortest accepted key, 16 bytes (128 bits). RFC 2104 advises at least the hash
+#: length (32 bytes for SHA-256); the examples and docs make 32-byte keys.
+MIN_KEY_BYTES = 16
+#: Longest accepted key; HMAC hashes longer keys down anyway.
+MAX_KEY_BYTES = 64
+#: Read timeout for one reply of the servo drive (must stay below the sample period).
+SERIAL_TIMEOUT_S = 0.005
+#: How long the cloud keeps the data of a node whose bind expired (for a quick resume).
+SILENT_NODE_RETENTION_S = 3600.0
+#: The cloud pool's operator API socket.
+CONTROL_SOCKET = Path("/run/dpccs/cloud.sock")
+
+_U32 = 0xFFFF_FFFF
+_MAX_KEY_FILE = 4096
+
+
+class ConfigError(ValueError):
+    """A configuration or key file is unusable.
+
+    Attributes
+    ----------
+    file
+        The file at fault.
+    key
+        Dotted key inside it (``nodes[2].horizon``), empty for the whole file.
+    problem
+        What is wrong and what is allowed.
+    """
+
+    def __init__(self, file: str | os.PathLike[str], key: str, problem: str) -> None:
+        self.file = os.fspath(file)
+        self.key = key
+        self.problem = problem
+        super().__init__(f"{self.file}: {key}: {problem}" if key else f"{self.file}: {problem}")
+
+
+# --- key files -------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class KeyFile:
+    """A per-node key and the file it came from (the secret never appears in repr)."""
+
+    path: Path
+    secret: bytes = field(repr=False)
+
+
+def load_key(path: str | os.PathLike[str]) -> bytes:
+    """Read a per-node key file.
+
+    The file holds the key as hexadecimal text (whitespace and line breaks are
+    ignored), at least :data:`MIN_KEY_BYTES` and at most :data:`MAX_KEY_BYTES`
+    bytes, e.g. made with ``openssl rand -hex 32 > node1.key``. Hex rather than
+    raw bytes so a trailing newline cannot silently become part of the key and
+    the file survives copy and paste. The file must be a regular file that
+    neither group nor others can access (``chmod 600``), as ssh demands of
+    private keys; the mode is checked on the opened file itself.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key file and the problem.
+    """
+    try:
+        # Non-blocking so that a FIFO in its place cannot hang the start.
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as err:
+        raise ConfigError(path, "", f"cannot open key file: {err.strerror}") from None
+    try:
+        info = os.fstat(fd)  # the opened file itself: no race with a rename
+        if not stat.S_ISREG(info.st_mode):
+            raise ConfigError(path, "", "key file is not a regular file")
+        if info.st_mode & 0o077:
+            raise ConfigError(
+                path,
+                "",
+                f"key file mode {stat.S_IMODE(info.st_mode):04o} lets group or others "
+                "access it; allowed: no group/other bits (chmod 600)",
+            )
+        raw = b""
+        while len(raw) <= _MAX_KEY_FILE:
+            chunk = os.read(fd, _MAX_KEY_FILE + 1 - len(raw))
+            if not chunk:
+                break
+            raw += chunk
+    finally:
+        os.close(fd)
+    if len(raw) > _MAX_KEY_FILE:
+        raise ConfigError(path, "", f"key file larger than {_MAX_KEY_FILE} bytes")
+    text = b"".join(raw.split())
+    try:
+        secret = bytes.fromhex(text.decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        raise ConfigError(
+            path, "", "key file must hold the key as hexadecimal digits (even count)"
+        ) from None
+    if not MIN_KEY_BYTES <= len(secret) <= MAX_KEY_BYTES:
+        raise ConfigError(
+            path,
+            "",
+            f"key is {len(secret)} bytes; allowed {MIN_KEY_BYTES}..{MAX_KEY_BYTES} bytes "
+            f"({2 * MIN_KEY_BYTES}..{2 * MAX_KEY_BYTES} hex digits)",
+        )
+    return secret
+
+
+# --- field specs -------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _Ctx:
+    """Where a value comes from: the file (for messages) and its directory (for paths)."""
+
+    file: Path
+
+    def error(self, key: str, problem: str) -> ConfigError:
+        return ConfigError(self.file, key, problem)
+
+
+def _kind(value: object) -> str:
+    """How a TOML value is named in messages: its TOML type, and the value if scalar."""
+    scalars: dict[type, str] = {bool: "boolean", int: "integer", float: "number", str: "string"}
+    name = scalars.get(type(value))
+    if name is not None:
+        return f"{name} {value!r}"
+    compound: dict[type, str] = {dict: "table", list: "array"}
+    return compound.get(type(value), type(value).__name__)
+
+
+class _Spec(abc.ABC):
+    """A field spec: checks and converts one TOML value."""
+
+    __slots__ = ()
+
+    @abc.abstractmethod
+    def describe(self) -> str:
+        """Type and allowed range, for messages and the docs."""
+
+    @abc.abstractmethod
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        """The converted value, or raise :class:`ConfigError` naming ``key``."""
+
+    def wrong(self, value: object, ctx: _Ctx, key: str) -> ConfigError:
+        return ctx.error(key, f"got {_kind(value)}; allowed: {self.describe()}")
+
+
+def _interval(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
+    def fmt(x: float) -> str:
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return str(int(x)) if x.is_integer() else f"{x:g}"
+
+    return f"{'(' if lo_open else '['}{fmt(lo)}, {fmt(hi)}{')' if hi_open else ']'}"
+
+
+@dataclass(frozen=True, slots=True)
+class _Int(_Spec):
+    lo: int
+    hi: int
+    check: Callable[[int], None] | None = None  # extra rule raising ValueError with its message
+
+    def describe(self) -> str:
+        return f"integer in [{self.lo}, {self.hi}]"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise self.wrong(value, ctx, key)
+        if self.check is not None:
+            try:
+                self.check(value)
+            except ValueError as err:
+                raise ctx.error(key, str(err)) from None
+        if not self.lo <= value <= self.hi:
+            raise self.wrong(value, ctx, key)
+        return value
+
+
+@dataclass(frozen=True, slots=True)
+class _Float(_Spec):
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_open: bool = False
+    hi_open: bool = False
+    allow_inf: bool = False  # +inf passes (only with hi = inf): "no limit"
+    text: str = ""  # how the range is shown, when the bounds print badly (multiples of pi)
+
+    def describe(self) -> str:
+        if self.text:
+            return self.text
+        if self.lo == -math.inf and self.hi == math.inf and not self.allow_inf:
+            return "finite number"
+        hi_open = self.hi_open or (self.hi == math.inf and not self.allow_inf)
+        return "number in " + _interval(self.lo, self.hi, self.lo_open, hi_open)
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise self.wrong(value, ctx, key)
+        x = float(value)
+        finite_ok = math.isfinite(x) or (self.allow_inf and x == self.hi == math.inf)
+        above = x > self.lo or (x == self.lo and not self.lo_open)
+        below = x < self.hi or (x == self.hi and not self.hi_open)
+        if not (finite_ok and above and below):  # NaN fails every comparison
+            raise self.wrong(value, ctx, key)
+        return x
+
+
+@dataclass(frozen=True, slots=True)
+class _Bool(_Spec):
+    def describe(self) -> str:
+        return "boolean"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, bool):
+            raise self.wrong(value, ctx, key)
+        return value
+
+
+@dataclass(frozen=True, slots=True)
+class _Str(_Spec):
+    def describe(self) -> str:
+        return "non-empty string"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, str) or value == "" or "\0" in value:
+            raise self.wrong(value, ctx, key)
+        return value
+
+
+@dataclass(frozen=True, slots=True)
+class _Url(_Spec):
+    """A URL with a scheme, or "" for none."""
+
+    def describe(self) -> str:
+        return 'URL with a scheme (e.g. "rerun+http://127.0.0.1:9876/proxy"), "" for none'
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, str):
+            raise self.wrong(value, ctx, key)
+        if value == "":
+            return None
+        if re.fullmatch(r"[A-Za-z][A-Za-z0-9+.-]*://\S+", value) is None:
+            raise self.wrong(value, ctx, key)
+        return value
+
+
+@dataclass(frozen=True, slots=True)
+class _Address(_Spec):
+    """A literal IP address (bind addresses: no name resolution at start)."""
+
+    def describe(self) -> str:
+        return "IPv4 or IPv6 address"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, str):
+            raise self.wrong(value, ctx, key)
+        try:
+            ipaddress.ip_address(value)
+        except ValueError:
+            raise self.wrong(value, ctx, key) from None
+        return value
+
+
+_HOSTNAME = r"(?=.{1,253}\Z)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?\.?)+"
+
+
+@dataclass(frozen=True, slots=True)
+class _Host(_Spec):
+    """An IP address or a DNS host name."""
+
+    def describe(self) -> str:
+        return "IP address or DNS host name"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, str):
+            raise self.wrong(value, ctx, key)
+        try:
+            ipaddress.ip_address(value)
+        except ValueError:
+            if re.fullmatch(_HOSTNAME, value) is None:
+                raise self.wrong(value, ctx, key) from None
+        return value
+
+
+@dataclass(frozen=True, slots=True)
+class _OneOf(_Spec):
+    choices: tuple[int | float | str, ...]
+
+    def describe(self) -> str:
+        return "one of " + ", ".join(
+            f'"{c}"' if isinstance(c, str) else f"{c:g}" for c in self.choices
+        )
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        for choice in self.choices:
+            # Same type, or an integer where a float is listed (`stopbits = 1`); a bool
+            # never passes for a number although Python has `True == 1`.
+            same_type = type(value) is type(choice) or (
+                type(value) is int and type(choice) is float
+            )
+            if same_type and value == choice:
+                return choice
+        raise self.wrong(value, ctx, key)
+
+
+@dataclass(frozen=True, slots=True)
+class _Policy(_Spec):
+    def describe(self) -> str:
+        return "one of " + ", ".join(f'"{p.value}"' for p in CompensatorPolicy)
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        try:
+            return CompensatorPolicy(value)
+        except ValueError:
+            raise self.wrong(value, ctx, key) from None
+
+
+@dataclass(frozen=True, slots=True)
+class _Path(_Spec):
+    """A file path, relative to the configuration file's directory."""
+
+    optional: bool = False  # "" means none
+
+    def describe(self) -> str:
+        return 'path ("" for none)' if self.optional else "path"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, str) or (value == "" and not self.optional) or "\0" in value:
+            raise self.wrong(value, ctx, key)
+        if value == "":
+            return None
+        return ctx.file.parent / Path(value).expanduser()
+
+
+@dataclass(frozen=True, slots=True)
+class _Key(_Spec):
+    """A key file path; the key is read and checked with :func:`load_key`."""
+
+    def describe(self) -> str:
+        return "path of a key file (hex, mode 0600)"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, str) or value == "":
+            raise self.wrong(value, ctx, key)
+        path = _Path().parse(value, ctx, key)
+        assert isinstance(path, Path)
+        try:
+            return KeyFile(path, load_key(path))
+        except ConfigError as err:
+            raise ctx.error(key, f"{err.file}: {err.problem}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class _Table(_Spec):
+    cls: type[DataclassInstance]
+
+    def describe(self) -> str:
+        return "table"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        return _build(self.cls, value, ctx, key)
+
+
+@dataclass(frozen=True, slots=True)
+class _Tables(_Spec):
+    cls: type[DataclassInstance]
+    min_len: int = 1
+
+    def describe(self) -> str:
+        return f"array of at least {self.min_len} tables"
+
+    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+        if not isinstance(value, list) or len(value) < self.min_len:
+            raise self.wrong(value, ctx, key)
+        return tuple(_build(self.cls, item, ctx, f"{key}[{i}]") for i, item in enumerate(value))
+
+
+def _meta(spec: _Spec, doc: str, *, toml: str | None = None) -> dict[str, object]:
+    """Field metadata declaring a TOML key: its spec, its meaning, its name if not the field's."""
+    return {"spec": spec, "doc": doc, "toml": toml}
+
+
+def _toml_name(f: Any) -> str:
+    name = f.metadata.get("toml") or f.name
+    assert isinstance(name, str)
+    return name
+
+
+def _join(where: str, name: str) -> str:
+    return f"{where}.{name}" if where else name
+
+
+_D = TypeVar("_D", bound="DataclassInstance")
+
+
+def _build(cls: type[_D], table: object, ctx: _Ctx, where: str) -> _D:
+    """Read one TOML table into the dataclass ``cls``, checking every key."""
+    if not isinstance(table, dict):
+        raise ctx.error(where or "(top level)", f"got {_kind(table)}; allowed: table")
+    specs = [f for f in fields(cls) if "spec" in f.metadata]
+    names = {_toml_name(f): f for f in specs}
+    unknown = sorted(set(table) - set(names))
+    if unknown:
+        raise ctx.error(
+            _join(where, unknown[0]), f"unknown key; allowed keys: {', '.join(sorted(names))}"
+        )
+    values: dict[str, object] = {}
+    for name, f in names.items():
+        spec = f.metadata["spec"]
+        assert isinstance(spec, _Spec)
+        dotted = _join(where, name)
+        if name in table:
+            values[f.name] = spec.parse(table[name], ctx, dotted)
+        elif f.default is MISSING:
+            if isinstance(spec, _Table) and not _required_keys(spec.cls):
+                values[f.name] = spec.parse({}, ctx, dotted)
+            else:
+                raise ctx.error(dotted, f"required key missing; allowed: {spec.describe()}")
+    obj = cls(**values)
+    # Checks across keys: a schema class may define `_check` yielding (key, problem).
+    check: Callable[[], Iterator[tuple[str, str]]] | None = getattr(obj, "_check", None)
+    first = None if check is None else next(check(), None)
+    if first is not None:
+        raise ctx.error(_join(where, first[0]), first[1])
+    return obj
+
+
+def _required_keys(cls: type[DataclassInstance]) -> list[str]:
+    return [_toml_name(f) for f in fields(cls) if "spec" in f.metadata and f.default is MISSING]
+
+
+def _check_order(lo_key: str, lo: float, hi_key: str, hi: float) -> Iterator[tuple[str, str]]:
+    if not lo < hi:
+        yield hi_key, f"got {hi:g}; allowed: greater than {lo_key} = {lo:g}"
+
+
+def _check_kd_needs_kp(prefix: str, kp: float, kd: float) -> Iterator[tuple[str, str]]:
+    if kd > 0 and kp == 0:
+        yield (
+            f"{prefix}kd",
+            f"got {kd:g} with {prefix}kp = 0 (filter time Kd/(Kp·N) undefined); "
+            f"allowed: {prefix}kd = 0 or {prefix}kp > 0",
+        )
+
+
+def _ns(seconds: float) -> int:
+    return round(seconds * 1e9)
+
+
+# --- shared pieces -------------------------------------------------------------------
+
+_PORT = _Int(1, 65535)
+_ID = _Int(0, _U32)
+_PERIOD = _Float(0.001, 10.0)
+_GAIN = _Float(0.0, 1e6)  # non-negative, as common.pid.PidParams requires
+_ANGLE = _Float(-math.pi, math.pi, text="number in [-π, π]")
+_FILTER_N = _Float(0.0, 1000.0, lo_open=True)
+_REFERENCE = _Float()
+
+
+# --- edge ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CloudEndpoint:
+    """``[cloud]``: where the cloud pool listens."""
+
+    host: str = field(
+        metadata=_meta(_Host(), "Cloud pool address or host name (resolved once at start).")
+    )
+    port: int = field(metadata=_meta(_PORT, "Cloud pool UDP port."))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LocalBind:
+    """``[local]``: the edge's own UDP socket."""
+
+    host: str = field(
+        default="0.0.0.0",
+        metadata=_meta(_Address(), 'Local address to bind; "0.0.0.0" or "::" = any.'),
+    )
+    port: int = field(
+        default=0, metadata=_meta(_Int(0, 65535), "Local UDP port; 0 = any (chosen by the kernel).")
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SerialConfig:
+    """``[serial]``: the RS232 link to the servo drive.
+
+    The fields match ``edge_daemon.drive.SerialConfig`` (pyserial's parameters),
+    so every accepted file opens there; ``timeout_s`` is the tick's reply deadline.
+    """
+
+    port: str = field(metadata=_meta(_Str(), "Serial device of the drive, e.g. /dev/ttyUSB0."))
+    baudrate: int = field(
+        default=115200,
+        metadata=_meta(
+            _OneOf((9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)),
+            "Line speed (bit/s).",
+        ),
+    )
+    bytesize: int = field(
+        default=8, metadata=_meta(_OneOf((5, 6, 7, 8)), "Data bits per character.")
+    )
+    parity: str = field(
+        default="N", metadata=_meta(_OneOf(("N", "E", "O")), "Parity: none, even, odd.")
+    )
+    stopbits: int = field(default=1, metadata=_meta(_OneOf((1, 2)), "Stop bits."))
+    rtscts: bool = field(default=False, metadata=_meta(_Bool(), "RTS/CTS hardware flow control."))
+    xonxoff: bool = field(default=False, metadata=_meta(_Bool(), "XON/XOFF software flow control."))
+    exclusive: bool = field(
+        default=True,
+        metadata=_meta(
+            _Bool(), "Lock the port (flock) so a second daemon cannot interleave frames."
+        ),
+    )
+    timeout_s: float = field(
+        default=SERIAL_TIMEOUT_S,
+        metadata=_meta(
+            _Float(0.0, 1.0, lo_open=True),
+            "Longest wait for the drive's reply within a tick; below sample_period_s.",
+        ),
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ActuatorConfig:
+    """``[actuator]``: limits every command written to the drive is clamped to."""
+
+    min_rad: float = field(metadata=_meta(_ANGLE, "Lowest gear angle (rad)."))
+    max_rad: float = field(metadata=_meta(_ANGLE, "Highest gear angle (rad); above min_rad."))
+    safe_rad: float = field(
+        default=0.0,
+        metadata=_meta(_ANGLE, "Command when nothing usable is available (NaN, no sequence yet)."),
+    )
+    max_rate_rad_s: float = field(
+        default=math.inf,
+        metadata=_meta(
+            _Float(0.0, math.inf, lo_open=True, allow_inf=True),
+            "Largest command change per second (rad/s); inf = no rate limit.",
+        ),
+    )
+
+    def limits(self) -> ActuatorLimits:
+        """The compensator's limits object."""
+        return ActuatorLimits(self.min_rad, self.max_rad, self.safe_rad, self.max_rate_rad_s)
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        yield from _check_order("min_rad", self.min_rad, "max_rad", self.max_rad)
+        if not self.min_rad <= self.safe_rad <= self.max_rad:
+            yield (
+                "safe_rad",
+                f"got {self.safe_rad:g}; allowed: [min_rad, max_rad] = "
+                f"[{self.min_rad:g}, {self.max_rad:g}]",
+            )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CompensatorConfig:
+    """``[compensator]``: how the applied input is picked from the cloud's sequence."""
+
+    policy: CompensatorPolicy = field(
+        default=CompensatorPolicy.ALIGNED,
+        metadata=_meta(
+            _Policy(),
+            '"aligned": element for the current tick; "paper": tau = [delay/Ts] (Section 3.2); '
+            '"off": element 0. All walk along the sequence through losses.',
+        ),
+    )
+    silence_limit_s: float | None = field(
+        default=None,
+        metadata=_meta(
+            _Float(0.0, 60.0, lo_open=True),
+            "Cloud silence after which the edge falls back; omit for the sequence length × Ts. "
+            "At least sample_period_s.",
+        ),
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FallbackConfig:
+    """``[fallback]``: the edge's local PID, used when the cloud cannot be."""
+
+    kp: float = field(default=defaults.PID_KP, metadata=_meta(_GAIN, "Proportional gain."))
+    ki: float = field(default=defaults.PID_KI, metadata=_meta(_GAIN, "Integral gain."))
+    kd: float = field(default=defaults.PID_KD, metadata=_meta(_GAIN, "Derivative gain."))
+    derivative_filter_n: float = field(
+        default=defaults.PID_DERIVATIVE_FILTER_N,
+        metadata=_meta(_FILTER_N, "Derivative filter N in Kd·s/(1 + s·Kd/(Kp·N))."),
+    )
+    reference_m: float = field(
+        default=defaults.REFERENCE_M,
+        metadata=_meta(_REFERENCE, "Ball position the fallback holds (m)."),
+    )
+
+    def params(self, limits: ActuatorLimits) -> PidParams:
+        """The fallback PID's parameters, saturating at the actuator limits."""
+        return PidParams(
+            self.kp, self.ki, self.kd, self.derivative_filter_n, limits.u_min, limits.u_max
+        )
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        yield from _check_kd_needs_kp("", self.kp, self.kd)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SessionConfig:
+    """``[session]``: bind keeping with the cloud."""
+
+    hello_interval_s: float = field(
+        default=defaults.HELLO_INTERVAL_S,
+        metadata=_meta(
+            _Float(1.0, 120.0),
+            "HELLO period; inside the cloud's bind lifetime and the 2-minute NAT floor.",
+        ),
+    )
+    hello_retry_s: float = field(
+        default=defaults.HELLO_RETRY_S,
+        metadata=_meta(
+            _Float(0.01, 60.0), "HELLO again when no reply came for this long (doubled per retry)."
+        ),
+    )
+    hello_retry_max_s: float = field(
+        default=defaults.HELLO_RETRY_MAX_S,
+        metadata=_meta(
+            _Float(0.01, 600.0), "Upper bound of the HELLO retry backoff; at least hello_retry_s."
+        ),
+    )
+    counter_file: Path | None = field(
+        default=None,
+        metadata=_meta(
+            _Path(optional=True),
+            "Where the uplink counter epoch is persisted so counters keep increasing "
+            'across restarts (replay window); "" = not persisted.',
+        ),
+    )
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.hello_retry_max_s < self.hello_retry_s:
+            yield (
+                "hello_retry_max_s",
+                f"got {self.hello_retry_max_s:g}; allowed: at least hello_retry_s = "
+                f"{self.hello_retry_s:g}",
+            )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EdgeConfig:
+    """The edge daemon's configuration file."""
+
+    node_id: int = field(metadata=_meta(_ID, "This plant's node id, as the cloud's [[nodes]] id."))
+    key_id: int = field(
+        metadata=_meta(_ID, "Id of this node's key, as the cloud's [[nodes]] key_id.")
+    )
+    key_file: KeyFile = field(metadata=_meta(_Key(), "File with this node's key (hex, mode 0600)."))
+    sample_period_s: float = field(
+        default=defaults.SAMPLE_PERIOD_S, metadata=_meta(_PERIOD, "Sample period Ts (s).")
+    )
+    cloud: CloudEndpoint = field(metadata=_meta(_Table(CloudEndpoint), "The cloud pool."))
+    local: LocalBind = field(metadata=_meta(_Table(LocalBind), "Local socket."))
+    serial: SerialConfig = field(metadata=_meta(_Table(SerialConfig), "Drive link."))
+    actuator: ActuatorConfig = field(metadata=_meta(_Table(ActuatorConfig), "Actuator limits."))
+    compensator: CompensatorConfig = field(
+        metadata=_meta(_Table(CompensatorConfig), "Compensator.")
+    )
+    fallback: FallbackConfig = field(metadata=_meta(_Table(FallbackConfig), "Local fallback PID."))
+    session: SessionConfig = field(metadata=_meta(_Table(SessionConfig), "Session timers."))
+
+    @property
+    def sample_period_ns(self) -> int:
+        """Ts in integer nanoseconds."""
+        return _ns(self.sample_period_s)
+
+    @property
+    def silence_limit_ns(self) -> int | None:
+        """The compensator's silence limit in nanoseconds (``None``: sequence length × Ts)."""
+        limit = self.compensator.silence_limit_s
+        return None if limit is None else _ns(limit)
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        if self.serial.timeout_s >= self.sample_period_s:
+            yield (
+                "serial.timeout_s",
+                f"got {self.serial.timeout_s:g} s; allowed: below sample_period_s = "
+                f"{self.sample_period_s:g} s",
+            )
+        limit = self.compensator.silence_limit_s
+        if limit is not None and limit < self.sample_period_s:
+            yield (
+                "compensator.silence_limit_s",
+                f"got {limit:g} s; allowed: at least sample_period_s = {self.sample_period_s:g} s",
+            )
+
+
+# --- cloud -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ListenConfig:
+    """``[listen]``: the pool's one UDP socket."""
+
+    host: str = field(
+        default="0.0.0.0", metadata=_meta(_Address(), 'Address to bind; "0.0.0.0" or "::" = any.')
+    )
+    port: int = field(metadata=_meta(_PORT, "UDP port the edges send to."))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PoolConfig:
+    """``[pool]``: worker processes and operator access."""
+
+    workers: int = field(
+        default=0, metadata=_meta(_Int(0, 1024), "Worker processes; 0 = one per CPU.")
+    )
+    silent_node_retention_s: float = field(
+        default=SILENT_NODE_RETENTION_S,
+        metadata=_meta(
+            _Float(0.0, 7 * 86400.0), "How long a node's data is kept after its bind expired."
+        ),
+    )
+    control_socket: Path = field(
+        default=CONTROL_SOCKET, metadata=_meta(_Path(), "Unix socket of the operator API.")
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BindConfig:
+    """``[bind]``: the bind table (paper Algorithm 3) and unauthenticated traffic."""
+
+    lifetime_s: float = field(
+        default=defaults.BIND_LIFETIME_S,
+        metadata=_meta(
+            _Float(1.0, 3600.0), "A bind expires this long after the last authenticated packet."
+        ),
+    )
+    max_binds: int = field(
+        default=defaults.BIND_TABLE_MAX,
+        metadata=_meta(_Int(1, 1_000_000), "Most binds kept (least recently used evicted)."),
+    )
+    unauth_rate_per_s: float = field(
+        default=defaults.UNAUTH_RATE_PER_S,
+        metadata=_meta(
+            _Float(0.0, 1e6, lo_open=True),
+            "Unauthenticated packets checked per second per source tuple.",
+        ),
+    )
+    unauth_burst: float = field(
+        default=defaults.UNAUTH_BURST,
+        metadata=_meta(_Float(1.0, 1e6), "Burst of that token bucket (packets)."),
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TelemetryConfig:
+    """``[telemetry]``: where Rerun data goes."""
+
+    recording: Path | None = field(
+        default=None,
+        metadata=_meta(_Path(optional=True), 'Write an .rrd recording here; "" = no recording.'),
+    )
+    connect_url: str | None = field(
+        default=None,
+        metadata=_meta(
+            _Url(), 'Stream to a running Rerun viewer at this URL; "" = do not connect.'
+        ),
+    )
+    serve: bool = field(
+        default=False,
+        metadata=_meta(_Bool(), "Serve the recording to viewers (Rerun's web/gRPC server)."),
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NodeConfig:
+    """``[[nodes]]``: one plant the pool controls."""
+
+    id: int = field(metadata=_meta(_ID, "Node id, as the edge's node_id; unique."))
+    key_id: int = field(metadata=_meta(_ID, "Key id the node signs with; unique."))
+    key_file: KeyFile = field(metadata=_meta(_Key(), "File with the node's key (hex, mode 0600)."))
+    sample_period_s: float = field(
+        default=defaults.SAMPLE_PERIOD_S,
+        metadata=_meta(_PERIOD, "Sample period Ts (s), as the edge's."),
+    )
+    horizon: int = field(
+        default=defaults.HORIZON_N,
+        metadata=_meta(
+            _Int(1, MAX_HORIZON, check=check_horizon),
+            "Prediction horizon N (block rows); the control datagram must fit 1200 bytes.",
+        ),
+    )
+    columns: int = field(
+        default=defaults.WINDOW_J,
+        metadata=_meta(
+            _Int(1, 100_000),
+            "Hankel columns j; at least 3·horizon so [Wp; Uf] can have full row rank.",
+        ),
+    )
+    lam: float = field(
+        default=defaults.LAMBDA,
+        metadata=_meta(_Float(0.0, 1e6), "Input weight lambda of the cost.", toml="lambda"),
+    )
+    increment_penalty: float = field(
+        default=0.0,
+        metadata=_meta(_Float(0.0, 1e6), "Weight on input increments Δu (0 = the paper's cost)."),
+    )
+    delay_aware: bool = field(
+        default=False,
+        metadata=_meta(
+            _Bool(), "Account for the measured delay in the prediction (beyond the paper)."
+        ),
+    )
+    pid_kp: float = field(
+        default=defaults.PID_KP, metadata=_meta(_GAIN, "Bootstrap PID proportional gain.")
+    )
+    pid_ki: float = field(
+        default=defaults.PID_KI, metadata=_meta(_GAIN, "Bootstrap PID integral gain.")
+    )
+    pid_kd: float = field(
+        default=defaults.PID_KD, metadata=_meta(_GAIN, "Bootstrap PID derivative gain.")
+    )
+    pid_derivative_filter_n: float = field(
+        default=defaults.PID_DERIVATIVE_FILTER_N,
+        metadata=_meta(_FILTER_N, "Bootstrap PID derivative filter N."),
+    )
+    u_min_rad: float = field(
+        metadata=_meta(_ANGLE, "Lowest input the controller may ask for (rad).")
+    )
+    u_max_rad: float = field(metadata=_meta(_ANGLE, "Highest input (rad); above u_min_rad."))
+    reference_m: float = field(
+        default=defaults.REFERENCE_M,
+        metadata=_meta(_REFERENCE, "Reference r for the ball position (m)."),
+    )
+    dither_rad: float = field(
+        default=0.0,
+        metadata=_meta(
+            _Float(0.0, math.pi, text="number in [0, π]"),
+            "Amplitude of the excitation added during PID bootstrap (rad); "
+            "below half of u_max_rad − u_min_rad.",
+        ),
+    )
+
+    @property
+    def sample_period_ns(self) -> int:
+        """Ts in integer nanoseconds."""
+        return _ns(self.sample_period_s)
+
+    def pid_params(self) -> PidParams:
+        """The bootstrap PID's parameters, saturating at the input limits."""
+        return PidParams(
+            self.pid_kp,
+            self.pid_ki,
+            self.pid_kd,
+            self.pid_derivative_filter_n,
+            self.u_min_rad,
+            self.u_max_rad,
+        )
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        yield from _check_kd_needs_kp("pid_", self.pid_kp, self.pid_kd)
+        if self.columns < 3 * self.horizon:
+            yield (
+                "columns",
+                f"got {self.columns}; allowed: at least 3·horizon = {3 * self.horizon} "
+                "([Wp; Uf] has 3N rows and needs at least as many columns)",
+            )
+        yield from _check_order("u_min_rad", self.u_min_rad, "u_max_rad", self.u_max_rad)
+        if self.dither_rad >= (self.u_max_rad - self.u_min_rad) / 2:
+            yield (
+                "dither_rad",
+                f"got {self.dither_rad:g}; allowed: below half the input range "
+                f"(u_max_rad − u_min_rad) / 2 = {(self.u_max_rad - self.u_min_rad) / 2:g}",
+            )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CloudConfig:
+    """The cloud pool's configuration file."""
+
+    listen: ListenConfig = field(metadata=_meta(_Table(ListenConfig), "UDP socket."))
+    pool: PoolConfig = field(metadata=_meta(_Table(PoolConfig), "Workers and operator API."))
+    bind: BindConfig = field(metadata=_meta(_Table(BindConfig), "Bind table."))
+    telemetry: TelemetryConfig = field(metadata=_meta(_Table(TelemetryConfig), "Rerun output."))
+    nodes: tuple[NodeConfig, ...] = field(
+        metadata=_meta(_Tables(NodeConfig), "The plants, one table each.")
+    )
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        for attr in ("id", "key_id"):
+            first: dict[int, int] = {}
+            for i, node in enumerate(self.nodes):
+                value = getattr(node, attr)
+                if value in first:
+                    yield (
+                        f"nodes[{i}].{attr}",
+                        f"got {value}, as nodes[{first[value]}].{attr}; allowed: unique values",
+                    )
+                first.setdefault(value, i)
+        if len(self.nodes) > self.bind.max_binds:
+            yield (
+                "nodes",
+                f"got {len(self.nodes)} nodes; allowed: at most bind.max_binds = "
+                f"{self.bind.max_binds}",
+            )
+
+
+# --- loading ---------------------------------------------------------------------------
+
+
+def _load(path: str | os.PathLike[str], cls: type[_D]) -> _D:
+    ctx = _Ctx(Path(path).absolute())
+    try:
+        with open(ctx.file, "rb") as handle:
+            data = tomllib.load(handle)
+    except OSError as err:
+        raise ConfigError(path, "", f"cannot read: {err.strerror}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(path, "", f"not valid TOML: {err}") from None
+    return _build(cls, data, ctx, "")
+
+
+def load_edge_config(path: str | os.PathLike[str]) -> EdgeConfig:
+    """Load and check an edge daemon configuration (and read its key file).
+
+    Raises
+    ------
+    ConfigError
+        On any unusable key or value, naming file, dotted key and what is allowed.
+    """
+    return _load(path, EdgeConfig)
+
+
+def load_cloud_config(path: str | os.PathLike[str]) -> CloudConfig:
+    """Load and check a cloud pool configuration (and read every node's key file).
+
+    Raises
+    ------
+    ConfigError
+        On any unusable key or value, naming file, dotted key and what is allowed.
+    """
+    return _load(path, CloudConfig)
+
+
+# --- reference documentation -------------------------------------------------------------
+
+
+def _format_default(value: object) -> str:
+    if value is MISSING:
+        return "required"
+    if value is None:
+        return "unset"
+    if isinstance(value, bool):
+        return "`true`" if value else "`false`"
+    if isinstance(value, float) and value == math.inf:
+        return "`inf`"
+    if isinstance(value, CompensatorPolicy):
+        return f'`"{value.value}"`'
+    if isinstance(value, str | Path):
+        return f'`"{value}"`'
+    return f"`{value}`"
+
+
+def _reference_rows(cls: type[DataclassInstance], where: str) -> Iterator[tuple[str, list[str]]]:
+    rows = []
+    nested: list[tuple[str, type[DataclassInstance]]] = []
+    for f in fields(cls):
+        spec = f.metadata.get("spec")
+        if spec is None:
+            continue
+        name = _toml_name(f)
+        if isinstance(spec, _Table):
+            nested.append((_join(where, name), spec.cls))
+            continue
+        if isinstance(spec, _Tables):
+            nested.append((_join(where, name) + "[]", spec.cls))
+            continue
+        default = _format_default(f.default)
+        rows.append(f"| `{name}` | {spec.describe()} | {default} | {f.metadata['doc']} |")
+    yield where, rows
+    for sub, sub_cls in nested:
+        yield from _reference_rows(sub_cls, sub)
+
+
+def reference_markdown() -> str:
+    """The key reference of both files as Markdown (``docs/configuration.md``)."""
+    out: list[str] = []
+    for title, cls in (("Edge daemon", EdgeConfig), ("Cloud pool", CloudConfig)):
+        out.append(f"### {title}\n")
+        for where, rows in _reference_rows(cls, ""):
+            if not rows:
+                continue
+            if where.endswith("[]"):
+                heading = f"`[[{where[:-2]}]]`"
+            else:
+                heading = f"`[{where}]`" if where else "top level"
+            out.append(f"#### {heading}\n")
+            out.append("| key | type and range | default | meaning |")
+            out.append("|---|---|---|---|")
+            out.extend(rows)
+            out.append("")
+    return "\n".join(out).rstrip() + "\n"

@@ -1,0 +1,223 @@
+"""The edge's control logic for one plant, sans-I/O.
+
+:class:`EdgeCore` composes the pieces from :mod:`common`: the
+:class:`~common.session.EdgeSession` (bind, renewal, authentication), the
+:class:`~common.compensator.Compensator` (which element of the newest control
+sequence to apply) and the local fallback :class:`~common.pid.Pid`. It owns no
+socket, port or clock: the daemon (serial port + UDP) and the fake edge nodes
+(simulated plant + UDP) both drive it, so they behave identically.
+
+Per tick ``k`` (the caller has just read ``y(k)`` from the drive)::
+
+    choice = compensator.choose(k)            # element of the newest sequence
+    if choice is FRESH/CONTINUED:  u = choice.u   (mode of that sequence)
+    else:                          u = fallback PID   (mode FALLBACK)
+    u = limits.clamp(u)                       # whatever produced it
+    Sample(k, now, u, y, edge figures) -> cloud
+
+The fallback PID tracks every applied input, so taking over from the cloud is
+bumpless; handing back is immediate (the cloud's DDPC anchors on the inputs it
+received). Times are integer nanoseconds of the edge's monotonic clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from common.compensator import Choice, Compensator, OfferStatus
+from common.pid import Pid
+from common.protocol import DropReason, Mode, NetTuple, Sample, Source
+from common.session import Bound, CloudGoodbye, ControlReceived, Dropped, EdgeSession, Rejected
+
+_NS = 1_000_000_000
+_I32_MAX = 2**31 - 1
+_U32_MAX = 2**32 - 1
+
+
+def _us(ns: int | None, *, signed: bool = True) -> int:
+    """Nanoseconds to the wire's microsecond fields, saturating; -1 for unknown."""
+    if ns is None:
+        return -1
+    return min(ns // 1000, _I32_MAX if signed else _U32_MAX)
+
+
+@dataclass(frozen=True, slots=True)
+class ModeSwitch:
+    """Control of the plant changed hands at tick ``k``."""
+
+    k: int
+    old: Mode
+    new: Mode
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What the caller must do at this tick."""
+
+    u: float  # command for the drive, clamped
+    mode: Mode
+    choice: Choice
+    datagrams: list[bytes]  # to send to the cloud
+    switch: ModeSwitch | None
+
+
+@dataclass(slots=True)
+class EdgeCounters:
+    """Cumulative figures for STATUS lines and the benchmarks."""
+
+    ticks: int = 0
+    samples_sent: int = 0
+    controls_accepted: int = 0
+    controls_ignored: int = 0
+    fallback_entries: int = 0
+    fallback_ticks: int = 0
+    rejects: int = 0
+    drops: dict[DropReason, int] = field(default_factory=lambda: dict.fromkeys(DropReason, 0))
+
+
+class EdgeCore:
+    """One plant's edge logic: session, compensator and fallback.
+
+    Parameters
+    ----------
+    session
+        The cloud session (not yet started).
+    compensator
+        The delay compensator; its limits clamp every command.
+    fallback
+        Local PID used when the cloud's sequence is exhausted or the cloud is
+        silent; its gains are the cloud's bootstrap gains by default.
+    reference
+        The fallback's reference (the cloud's own reference is not sent down).
+    sample_period_ns
+        Ts.
+    """
+
+    def __init__(
+        self,
+        *,
+        session: EdgeSession,
+        compensator: Compensator,
+        fallback: Pid,
+        reference: float,
+        sample_period_ns: int,
+    ) -> None:
+        self.session = session
+        self.compensator = compensator
+        self.fallback = fallback
+        self.reference = reference
+        self._ts_ns = sample_period_ns
+        self._dt = sample_period_ns / _NS
+        self._mode = Mode.HOLD
+        self._u_prev: float | None = None
+        self._delay_ns: int | None = None
+        self._answered_k = -1
+        self.counters = EdgeCounters()
+
+    @property
+    def mode(self) -> Mode:
+        """Who controlled the plant at the last tick."""
+        return self._mode
+
+    @property
+    def last_delay_ns(self) -> int | None:
+        """Total delay of the newest valid control sequence."""
+        return self._delay_ns
+
+    def start(self, now_ns: int) -> list[bytes]:
+        """Begin the session: the first HELLO."""
+        return self.session.start(now_ns / _NS)
+
+    def poll(self, now_ns: int) -> list[bytes]:
+        """Datagrams whose session timers are due (HELLO retries and renewals)."""
+        return self.session.poll(now_ns / _NS)
+
+    def next_timer_ns(self) -> int | None:
+        """When :meth:`poll` next has something to send."""
+        due = self.session.next_timer()
+        return None if due is None else int(due * _NS)
+
+    def goodbye(self) -> bytes:
+        """Close the session (on SIGTERM)."""
+        return self.session.goodbye()
+
+    def receive(self, datagram: bytes, source: NetTuple, now_ns: int) -> list[Bound | Rejected]:
+        """Feed one datagram from the network; returns the events worth logging."""
+        notable: list[Bound | Rejected] = []
+        for event in self.session.receive(datagram, source, now_ns / _NS):
+            if isinstance(event, ControlReceived):
+                offer = self.compensator.offer(event.control, now_ns)
+                if offer.delay_ns is not None:
+                    self._delay_ns = offer.delay_ns
+                    self._answered_k = event.control.k
+                if offer.status is OfferStatus.ACCEPTED:
+                    self.counters.controls_accepted += 1
+                else:
+                    self.counters.controls_ignored += 1
+            elif isinstance(event, Dropped):
+                self.counters.drops[event.reason] += 1
+            elif isinstance(event, Rejected):
+                self.counters.rejects += 1
+                notable.append(event)
+            elif isinstance(event, Bound):
+                notable.append(event)
+            else:
+                assert isinstance(event, CloudGoodbye)
+        return notable
+
+    def tick(
+        self, k: int, y: float, now_ns: int, *, jitter_ns: int = 0, serial_rtt_ns: int | None = None
+    ) -> TickResult:
+        """Choose and report the input of tick ``k`` given the measurement ``y(k)``."""
+        self.counters.ticks += 1
+        choice = self.compensator.choose(k, now_ns, self._u_prev)
+        limits = self.compensator.limits
+        if choice.source in (Source.FRESH, Source.CONTINUED):
+            assert choice.mode is not None
+            u, mode = choice.u, choice.mode
+            # Keep the fallback's state consistent with what the plant gets.
+            self.fallback.track(u, self.reference, y, self._dt)
+        else:
+            if self._mode in (Mode.PID, Mode.DDPC):
+                # Taking over from the cloud (start-up is not counted as a fallback).
+                self.counters.fallback_entries += 1
+            self.counters.fallback_ticks += 1
+            u = limits.clamp(
+                self.fallback.update(self.reference, y, self._dt), self._u_prev, self._dt
+            )
+            mode = Mode.FALLBACK
+        switch = ModeSwitch(k, self._mode, mode) if mode is not self._mode else None
+        self._mode = mode
+        self._u_prev = u
+
+        datagrams: list[bytes] = []
+        if self.session.bound:
+            applied = choice.index if choice.source in (Source.FRESH, Source.CONTINUED) else None
+            sample = Sample(
+                k=k,
+                t_send_ns=now_ns,
+                u=u,
+                y=y,
+                delay_us=_us(self._delay_ns),
+                tau=-1 if applied is None else applied,
+                losses=min(self.compensator.counters.losses, _U32_MAX),
+                jitter_us=_us(jitter_ns),
+                serial_rtt_us=_us(serial_rtt_ns),
+                mode=mode,
+                source=choice.source,
+                answered_k=self._answered_k,
+            )
+            datagrams.append(self.session.sample(sample, now_ns / _NS))
+            self.counters.samples_sent += 1
+        return TickResult(u, mode, choice, datagrams, switch)
+
+    def status_line(self) -> str:
+        """One line for systemd's STATUS= and the logs."""
+        bound = "bound" if self.session.bound else "binding"
+        delay = "-" if self._delay_ns is None else f"{self._delay_ns / 1e6:.1f} ms"
+        mapped = self.session.mapped
+        nat = f" via {mapped}" if mapped is not None and mapped != self.session.internal else ""
+        return (
+            f"{self._mode.name} {bound}{nat}, delay {delay}, "
+            f"losses {self.compensator.counters.losses}, fallbacks {self.counters.fallback_entries}"
+        )
