@@ -17,7 +17,6 @@ and raises :class:`ValueError`.
 from __future__ import annotations
 
 import enum
-import hashlib
 import hmac
 import ipaddress
 import math
@@ -257,6 +256,25 @@ _ALLOWED: dict[MsgType, frozenset[Direction]] = {
     MsgType.REJECT: frozenset({Direction.DOWN}),
 }
 
+# Plain-int lookups for the decoder's hot path: an enum call costs more than the
+# rest of a sample's parsing.
+_MSG_TYPES: dict[int, MsgType] = {int(t): t for t in MsgType}
+_DIRECTIONS: dict[int, Direction] = {int(d): d for d in Direction}
+_MODES: dict[int, Mode] = {int(m): m for m in Mode}
+_SOURCES: dict[int, Source] = {int(s): s for s in Source}
+_REJECT_REASONS: dict[int, RejectReason] = {int(r): r for r in RejectReason}
+_ALLOWED_INT: dict[int, frozenset[int]] = {
+    int(t): frozenset(int(d) for d in ds) for t, ds in _ALLOWED.items()
+}
+_FIXED_LEN: dict[int, int] = {
+    MsgType.HELLO: _HELLO.size,
+    MsgType.BIND_REPLY: _BIND_REPLY.size,
+    MsgType.SAMPLE: _SAMPLE.size,
+    MsgType.KEEPALIVE: _KEEPALIVE.size,
+    MsgType.GOODBYE: _GOODBYE.size,
+    MsgType.REJECT: _REJECT.size,
+}
+
 _U32 = 0xFFFF_FFFF
 _U64 = 0xFFFF_FFFF_FFFF_FFFF
 
@@ -359,9 +377,32 @@ def _encode_payload(msg: Message) -> bytes:
     raise TypeError(f"not a protocol message: {msg!r}")
 
 
-def _decode_payload(msg_type: MsgType, payload: bytes) -> Message:
+def _decode_payload(msg_type: int, payload: bytes) -> Message:
     """Decode a payload whose length was already checked by the caller."""
-    if msg_type is MsgType.HELLO:
+    # The two per-tick types first: the rest is rare.
+    if msg_type == MsgType.SAMPLE:
+        k, t_send, u, y, delay, tau, losses, jitter, rtt, mode, source, answered = _SAMPLE.unpack(
+            payload
+        )
+        mode_m = _MODES.get(mode)
+        source_m = _SOURCES.get(source)
+        if mode_m is None or source_m is None or not _finite(u, y):
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        if not _answered_k_ok(k, answered):
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        return Sample(k, t_send, u, y, delay, tau, losses, jitter, rtt, mode_m, source_m, answered)
+    if msg_type == MsgType.CONTROL:
+        k, t_send, t_recv, t_out, mode, late, horizon = _CONTROL_HEAD.unpack_from(payload)
+        mode_m = _MODES.get(mode)
+        if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode_m is None:
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        if len(payload) != _CONTROL_HEAD.size + 8 * horizon:
+            raise _BadPayload(DropReason.BAD_LENGTH)
+        values = struct.unpack_from(f"!{horizon}d", payload, _CONTROL_HEAD.size)
+        if not _finite(*values):
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        return Control(k, t_send, t_recv, t_out, mode_m, bool(late), values)
+    if msg_type == MsgType.HELLO:
         node_id, internal, period, software = _HELLO.unpack(payload)
         if period == 0:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
@@ -373,59 +414,32 @@ def _decode_payload(msg_type: MsgType, payload: bytes) -> Message:
         except UnicodeDecodeError:
             raise _BadPayload(DropReason.OUT_OF_RANGE) from None
         return Hello(node_id, NetTuple.unpack(internal), period, name)
-    if msg_type is MsgType.BIND_REPLY:
+    if msg_type == MsgType.BIND_REPLY:
         mapped, lifetime, horizon, columns, period, lam = _BIND_REPLY.unpack(payload)
         if not (_finite(lam) and lam >= 0 and 1 <= horizon <= MAX_HORIZON and period > 0):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         return BindReply(NetTuple.unpack(mapped), lifetime, horizon, columns, period, lam)
-    if msg_type is MsgType.SAMPLE:
-        k, t_send, u, y, delay, tau, losses, jitter, rtt, mode, source, answered = _SAMPLE.unpack(
-            payload
-        )
-        if not _finite(u, y) or mode not in Mode._value2member_map_:
-            raise _BadPayload(DropReason.OUT_OF_RANGE)
-        if source not in Source._value2member_map_ or not _answered_k_ok(k, answered):
-            raise _BadPayload(DropReason.OUT_OF_RANGE)
-        return Sample(
-            k, t_send, u, y, delay, tau, losses, jitter, rtt, Mode(mode), Source(source), answered
-        )
-    if msg_type is MsgType.CONTROL:
-        k, t_send, t_recv, t_out, mode, late, horizon = _CONTROL_HEAD.unpack_from(payload)
-        if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode not in Mode._value2member_map_:
-            raise _BadPayload(DropReason.OUT_OF_RANGE)
-        if len(payload) != _CONTROL_HEAD.size + 8 * horizon:
-            raise _BadPayload(DropReason.BAD_LENGTH)
-        values = struct.unpack_from(f"!{horizon}d", payload, _CONTROL_HEAD.size)
-        if not _finite(*values):
-            raise _BadPayload(DropReason.OUT_OF_RANGE)
-        return Control(k, t_send, t_recv, t_out, Mode(mode), bool(late), values)
-    if msg_type is MsgType.KEEPALIVE:
+    if msg_type == MsgType.KEEPALIVE:
         return Keepalive(*_KEEPALIVE.unpack(payload))
-    if msg_type is MsgType.GOODBYE:
+    if msg_type == MsgType.GOODBYE:
         return Goodbye(*_GOODBYE.unpack(payload))
     (reason,) = _REJECT.unpack(payload)
-    if reason not in RejectReason._value2member_map_:
+    reason_m = _REJECT_REASONS.get(reason)
+    if reason_m is None:
         raise _BadPayload(DropReason.OUT_OF_RANGE)
-    return Reject(RejectReason(reason))
+    return Reject(reason_m)
 
 
-def _payload_length_ok(msg_type: MsgType, length: int) -> bool:
-    fixed = {
-        MsgType.HELLO: _HELLO.size,
-        MsgType.BIND_REPLY: _BIND_REPLY.size,
-        MsgType.SAMPLE: _SAMPLE.size,
-        MsgType.KEEPALIVE: _KEEPALIVE.size,
-        MsgType.GOODBYE: _GOODBYE.size,
-        MsgType.REJECT: _REJECT.size,
-    }
-    if msg_type is MsgType.CONTROL:
+def _payload_length_ok(msg_type: int, length: int) -> bool:
+    if msg_type == MsgType.CONTROL:
         extra = length - _CONTROL_HEAD.size
         return extra >= 8 and extra % 8 == 0
-    return length == fixed[msg_type]
+    return length == _FIXED_LEN[msg_type]
 
 
 def _tag(key: bytes, signed: bytes) -> bytes:
-    return hmac.new(key, signed, hashlib.sha256).digest()[:TAG_LEN]
+    # hmac.digest is the one-shot fast path (no HMAC object).
+    return hmac.digest(key, signed, "sha256")[:TAG_LEN]
 
 
 def seal(msg: Message, *, key_id: int, counter: int, key: bytes, direction: Direction) -> bytes:
@@ -475,34 +489,38 @@ def seal(msg: Message, *, key_id: int, counter: int, key: bytes, direction: Dire
     return signed + _tag(key, signed)
 
 
-def peek_key_id(datagram: bytes) -> int | Drop:
-    """Check a datagram's structure (no auth) and return its key id.
-
-    This is the cheap part done before any HMAC, so that garbage is dropped
-    without cost and the caller can rate-limit before authenticating.
-    """
-    if len(datagram) > MAX_DATAGRAM:
+def _check_header(datagram: bytes) -> tuple[int, int, int, int, int] | Drop:
+    """Structure checks without crypto: (type, direction, key id, counter, length) or a Drop."""
+    size = len(datagram)
+    if size > MAX_DATAGRAM:
         return Drop(DropReason.OVERSIZED)
-    if len(datagram) < HEADER_LEN + TAG_LEN:
+    if size < HEADER_LEN + TAG_LEN:
         return Drop(DropReason.TRUNCATED)
-    magic, version, msg_type, direction, _reserved, key_id, _counter, length = _HEADER.unpack_from(
+    magic, version, msg_type, direction, _reserved, key_id, counter, length = _HEADER.unpack_from(
         datagram
     )
     if magic != MAGIC:
         return Drop(DropReason.BAD_MAGIC)
     if version != VERSION:
         return Drop(DropReason.BAD_VERSION, key_id)
-    if msg_type not in MsgType._value2member_map_:
+    allowed = _ALLOWED_INT.get(msg_type)
+    if allowed is None:
         return Drop(DropReason.BAD_TYPE, key_id)
-    if direction not in Direction._value2member_map_:
+    if direction not in allowed:
         return Drop(DropReason.BAD_DIRECTION, key_id)
-    if direction not in _ALLOWED[MsgType(msg_type)]:
-        return Drop(DropReason.BAD_DIRECTION, key_id)
-    if HEADER_LEN + length + TAG_LEN != len(datagram):
+    if HEADER_LEN + length + TAG_LEN != size or not _payload_length_ok(msg_type, length):
         return Drop(DropReason.BAD_LENGTH, key_id)
-    if not _payload_length_ok(MsgType(msg_type), length):
-        return Drop(DropReason.BAD_LENGTH, key_id)
-    return int(key_id)
+    return msg_type, direction, key_id, counter, length
+
+
+def peek_key_id(datagram: bytes) -> int | Drop:
+    """Check a datagram's structure (no auth) and return its key id.
+
+    This is the cheap part done before any HMAC, so that garbage is dropped
+    without cost and the caller can rate-limit before authenticating.
+    """
+    checked = _check_header(datagram)
+    return checked if isinstance(checked, Drop) else checked[2]
 
 
 def open_datagram(datagram: bytes, keys: Mapping[int, bytes], expect: Direction) -> Packet | Drop:
@@ -523,25 +541,20 @@ def open_datagram(datagram: bytes, keys: Mapping[int, bytes], expect: Direction)
         The authenticated message, or why it was dropped. Replay is not checked
         here: that is the receiver's :class:`common.replay.ReplayWindow`.
     """
-    peeked = peek_key_id(datagram)
-    if isinstance(peeked, Drop):
-        return peeked
-    key_id = peeked
-    _, _, msg_type, direction, _, _, counter, length = _HEADER.unpack_from(datagram)
+    checked = _check_header(datagram)
+    if isinstance(checked, Drop):
+        return checked
+    msg_type, direction, key_id, counter, length = checked
     if direction != expect:
         return Drop(DropReason.BAD_DIRECTION, key_id)
     key = keys.get(key_id)
     if key is None:
         return Drop(DropReason.UNKNOWN_KEY, key_id)
-    signed = datagram[: HEADER_LEN + length]
-    if not hmac.compare_digest(_tag(key, signed), datagram[HEADER_LEN + length :]):
+    end = HEADER_LEN + length
+    if not hmac.compare_digest(_tag(key, datagram[:end]), datagram[end:]):
         return Drop(DropReason.BAD_TAG, key_id)
     try:
-        message = _decode_payload(MsgType(msg_type), datagram[HEADER_LEN : HEADER_LEN + length])
+        message = _decode_payload(msg_type, datagram[HEADER_LEN:end])
     except _BadPayload as bad:
         return Drop(bad.reason, key_id)
-    except (struct.error, ValueError):
-        # An authenticated peer sent a structurally wrong payload (e.g. a bad
-        # address): still their bad input, not ours.
-        return Drop(DropReason.OUT_OF_RANGE, key_id)
-    return Packet(key_id, counter, Direction(direction), message)
+    return Packet(key_id, counter, _DIRECTIONS[direction], message)
