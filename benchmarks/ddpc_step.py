@@ -1,0 +1,231 @@
+"""Per-step cost of DDPC: reference path, fast path, batched fast path.
+
+A *step* is what the cloud does per received sample: push one sample ``(u(k), y(k))``, bring
+the predictor up to date, and compute ``u_f`` (eq. 17). Three paths are timed on the same noisy
+closed-loop SISO data (a random stable 4th-order plant under P control with dither):
+
+* reference: ``DdpcController(method="reference", ridge=0)``, eq. (15) by least squares on
+  freshly built Hankel matrices every step (what the paper does);
+* fast: ``DdpcController()``, Gram rank-2 update + one Cholesky (the default);
+* batched: ``BatchedDdpc(B)`` for B in ``--plants``; its time per step is divided by B.
+
+Usage::
+
+    python benchmarks/ddpc_step.py            # full run, a table on stdout
+    python benchmarks/ddpc_step.py --quick    # fewer steps, for a smoke test
+    python benchmarks/ddpc_step.py --json > out.json
+    python benchmarks/ddpc_step.py --sizes 10x100,30x400 --plants 1,1000
+
+Timing is wall clock (``time.perf_counter_ns``) per step with the garbage collector off, after a
+few warm-up steps; median and 99th percentile are reported in microseconds. The machine's load
+matters (OpenBLAS threads are slowed badly by other busy processes): the JSON records the load
+average and the ``OPENBLAS_NUM_THREADS`` / ``OMP_NUM_THREADS`` in force; set them yourself.
+
+JSON keys (``--json`` prints one object):
+
+``machine``
+    ``python``, ``numpy``, ``scipy``, ``cpus``, ``load_avg`` (1, 5, 15 min, before the run),
+    ``env`` (the thread variables above, ``null`` when unset).
+``args``
+    The options used (``quick``, ``sizes``, ``plants``).
+``results``
+    One object per ``(N, j)`` with keys ``N``, ``j``, ``m``, ``p`` (always 1, 1);
+    ``reference``, ``fast``: ``{"median_us", "p99_us", "steps"}`` per step;
+    ``speedup_fast_vs_reference``: median reference / median fast, same run;
+    ``batched``: ``{"<B>": {"median_us", "p99_us", "steps", "state_mib"}}`` where the times are
+    per plant-step (batched step time / B) and ``state_mib`` is the memory of the B Gram matrices,
+    ``B (2N(m+p))^2`` floats, the dominant state;
+    ``targets``: ``{"fast_20x_reference": bool, "batched_10us_at_1000": bool | null}`` (checked
+    only where the issue sets them, ``(30, 400)``; ``null`` elsewhere or when B=1000 not run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import scipy
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cloud_pool.ddpc import BatchedDdpc, DdpcController
+from cloud_pool.lti import closed_loop_data, random_stable_lti
+
+SIZES = ((10, 100), (20, 200), (30, 400), (50, 500))
+PLANTS = (1, 10, 100, 1000)
+REFERENCE = 0.5
+
+
+def loop_data(n_samples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Noisy closed-loop data of the first random plant from ``seed`` whose loop is stable."""
+    for s in range(seed, seed + 50):
+        rng = np.random.default_rng(s)
+        try:
+            return closed_loop_data(random_stable_lti(4, 1, 1, rng), n_samples, rng, noise=0.02)
+        except ValueError:
+            continue
+    raise RuntimeError("no stable loop found")
+
+
+def time_steps(step: Callable[[int], object], first: int, steps: int, warmup: int) -> np.ndarray:
+    """Run ``step(k)`` for ``k = first ..``; return the timed durations in microseconds."""
+    for k in range(first, first + warmup):
+        step(k)
+    out = np.empty(steps)
+    gc.disable()
+    try:
+        for i in range(steps):
+            k = first + warmup + i
+            t0 = time.perf_counter_ns()
+            step(k)
+            out[i] = (time.perf_counter_ns() - t0) / 1e3
+    finally:
+        gc.enable()
+    return out
+
+
+def summary(us: np.ndarray, scale: float = 1.0) -> dict[str, float | int]:
+    return {
+        "median_us": float(np.median(us)) / scale,
+        "p99_us": float(np.percentile(us, 99)) / scale,
+        "steps": int(us.size),
+    }
+
+
+def bench_single(method: str, n: int, j: int, u: np.ndarray, y: np.ndarray, steps: int) -> dict:
+    ridge = 0.0 if method == "reference" else 1e-8
+    ctrl = DdpcController(n, j, method=method, ridge=ridge)  # type: ignore[arg-type]
+    first = 2 * n + j - 1
+    for k in range(first):
+        ctrl.push(u[k], y[k])
+
+    def step(k: int) -> None:
+        ctrl.push(u[k], y[k])
+        ctrl.compute(REFERENCE)
+
+    return summary(time_steps(step, first, steps, warmup=3))
+
+
+def bench_batched(n: int, j: int, b: int, u: np.ndarray, y: np.ndarray, steps: int) -> dict:
+    ctrl = BatchedDdpc(b, n, j)
+    # Plant i sees the data shifted by i samples, so the B problems differ.
+    shift = np.arange(b) % 97
+    first = 2 * n + j - 1
+    for k in range(first):
+        ctrl.push(u[k + shift, 0], y[k + shift, 0])
+
+    def step(k: int) -> None:
+        ctrl.push(u[k + shift, 0], y[k + shift, 0])
+        ctrl.compute(REFERENCE)
+
+    out = summary(time_steps(step, first, steps, warmup=2), scale=b)
+    n_c = 4 * n
+    out["state_mib"] = b * n_c * n_c * 8 / 2**20
+    return out
+
+
+def run(args: argparse.Namespace) -> dict:
+    results = []
+    for n, j in args.sizes:
+        ref_steps = max(10, (8 if args.quick else 40) * 10_000 // (j * n))
+        fast_steps = 100 if args.quick else 1000
+        u, y = loop_data(2 * n + j + max(ref_steps, fast_steps) + 200, seed=n * 1000 + j)
+        res: dict = {"N": n, "j": j, "m": 1, "p": 1}
+        res["reference"] = bench_single("reference", n, j, u, y, ref_steps)
+        res["fast"] = bench_single("fast", n, j, u, y, fast_steps)
+        res["speedup_fast_vs_reference"] = res["reference"]["median_us"] / res["fast"]["median_us"]
+        res["batched"] = {}
+        for b in args.plants:
+            work = b * (4 * n) ** 3  # ~ flops of one batched step, to bound the run time
+            steps = int(
+                np.clip((2e9 if args.quick else 2e10) / work, 5, 200 if args.quick else 500)
+            )
+            res["batched"][str(b)] = bench_batched(n, j, b, u, y, steps)
+            print(f"  done N={n} j={j} B={b}", file=sys.stderr)
+        at_target = (n, j) == (30, 400)
+        big = res["batched"].get("1000")
+        res["targets"] = {
+            "fast_20x_reference": res["speedup_fast_vs_reference"] >= 20 if at_target else None,
+            "batched_10us_at_1000": (big["median_us"] <= 10) if at_target and big else None,
+        }
+        results.append(res)
+    return {
+        "machine": {
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "scipy": scipy.__version__,
+            "cpus": os.cpu_count(),
+            "load_avg": list(os.getloadavg()),
+            "env": {v: os.environ.get(v) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")},
+        },
+        "args": {"quick": args.quick, "sizes": args.sizes, "plants": args.plants},
+        "results": results,
+    }
+
+
+def table(report: dict) -> str:
+    lines = [
+        f"load avg {report['machine']['load_avg']}, env {report['machine']['env']}",
+        "per step, microseconds: median / p99   (batched: per plant-step)",
+        f"{'N':>3} {'j':>4} {'reference':>17} {'fast':>15} {'speedup':>8}  batched by plants B",
+    ]
+    for r in report["results"]:
+        bat = "  ".join(
+            f"B={b}: {v['median_us']:.1f}/{v['p99_us']:.1f} ({v['state_mib']:.0f} MiB)"
+            for b, v in r["batched"].items()
+        )
+        ref, fast = r["reference"], r["fast"]
+        lines.append(
+            f"{r['N']:>3} {r['j']:>4} {ref['median_us']:>8.0f}/{ref['p99_us']:<8.0f}"
+            f" {fast['median_us']:>7.1f}/{fast['p99_us']:<7.1f}"
+            f" {r['speedup_fast_vs_reference']:>7.1f}x  {bat}"
+        )
+    for r in report["results"]:
+        for name, ok in r["targets"].items():
+            if ok is not None:
+                lines.append(f"target {name} at N={r['N']} j={r['j']}: {'met' if ok else 'MISSED'}")
+    return "\n".join(lines)
+
+
+def parse_pairs(text: str) -> list[tuple[int, int]]:
+    pairs = []
+    for item in text.split(","):
+        n, _, j = item.partition("x")
+        pairs.append((int(n), int(j)))
+    return pairs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description="Time one DDPC step (push + predictor + u_f) on the reference path, the "
+        "fast path and the batched path. See the module docstring for the JSON keys.",
+    )
+    parser.add_argument("--quick", action="store_true", help="fewer steps (smoke test, ~1 min)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object, not a table")
+    parser.add_argument(
+        "--sizes",
+        type=parse_pairs,
+        default=list(SIZES),
+        help="comma-separated NxJ pairs (default 10x100,20x200,30x400,50x500)",
+    )
+    parser.add_argument(
+        "--plants",
+        type=lambda s: [int(b) for b in s.split(",")],
+        default=list(PLANTS),
+        help="comma-separated batch sizes B (default 1,10,100,1000)",
+    )
+    args = parser.parse_args()
+    report = run(args)
+    print(json.dumps(report, indent=2) if args.json else table(report))
+
+
+if __name__ == "__main__":
+    main()
