@@ -308,7 +308,12 @@ CLOUD_REJECTIONS: list[tuple[str, object, str, str]] = [
     ("nodes[1].horizon", MAX_HORIZON + 1, "nodes[1].horizon", f"allowed 1..{MAX_HORIZON}"),
     ("nodes[1].horizon", 0, "nodes[1].horizon", "does not fit one datagram"),
     ("nodes[1].horizon", "10", "nodes[1].horizon", f"integer in [1, {MAX_HORIZON}]"),
-    ("nodes[0].columns", 29, "nodes[0].columns", "at least 3·horizon = 30"),
+    (
+        "nodes[0].columns",
+        3 * defaults.HORIZON_N - 1,
+        "nodes[0].columns",
+        f"at least 3·horizon = {3 * defaults.HORIZON_N}",
+    ),
     ("nodes[0].columns", 0, "nodes[0].columns", "integer in [1, 100000]"),
     ("nodes[1].id", 1, "nodes[1].id", "as nodes[0].id; allowed: unique values"),
     ("nodes[1].key_id", 10, "nodes[1].key_id", "as nodes[0].key_id; allowed: unique values"),
