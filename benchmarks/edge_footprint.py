@@ -1,0 +1,246 @@
+"""Footprint of the edge daemon: resident memory, CPU share at 50 Hz, tick jitter.
+
+Runs the daemon (``python -m edge_daemon.cli``, a subprocess, uvloop when
+installed) against ``dpccs-fake-drive`` on a pseudo-terminal and a fake cloud
+in this process (real UDP on 127.0.0.1, a PID answering every sample after
+``--cloud-delay-ms``), with a fake ``NOTIFY_SOCKET`` and a 2 s watchdog as
+under systemd. Once the daemon is READY it runs for ``--duration`` seconds;
+then it is stopped with SIGTERM and its exit stats are read. ``--event-loop``
+is passed to the daemon (``auto``: uvloop when installed).
+
+* RSS: ``VmRSS`` and ``VmHWM`` (peak) of the daemon from ``/proc/PID/status``
+  at the end of the window, in KiB.
+* CPU: ``utime + stime`` of the daemon from ``/proc/PID/stat`` over the
+  window, divided by the window's wall time: the share of one core.
+* Tick jitter: the daemon's own histogram of tick lateness (wake-up minus
+  deadline, 10 µs bins), over the whole run, from its ``stats`` line.
+
+Targets (issue 5): RSS <= 25 MiB, CPU <= 3 % of one core, jitter p99 <= 1 ms.
+The figures are printed as measured, target met or not.
+
+``--json`` prints one object with these keys:
+
+``duration_s``, ``period_s``, ``loop``
+    The measured window, the sample period, the daemon's event loop.
+``rss_kib``, ``hwm_kib``
+    Resident and peak resident memory at the end of the window.
+``cpu_percent``
+    CPU over the window, % of one core.
+``jitter_p50_us``, ``jitter_p99_us``, ``jitter_max_us``, ``ticks``, ``skipped``
+    Tick lateness quantiles, ticks served and skipped (whole run).
+``serial_rtt_p50_us``, ``serial_rtt_p99_us``
+    Round trip of the drive frames (request written to REPORT parsed).
+``reused``, ``held``
+    Ticks that reused an earlier ``y`` or held, for want of a timely REPORT.
+``targets``, ``met``
+    ``{"rss_kib": 25600, "cpu_percent": 3.0, "jitter_p99_us": 1000}`` and
+    whether each figure is within its target.
+``cpus``, ``load_1min``
+    The machine: usable CPUs and the load average when the run began.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common.pid import Pid, PidParams
+from common.protocol import Mode
+from edge_daemon.daemon import EVENT_LOOPS
+from edge_daemon.fake_cloud import FakeCloud, PidAnswer
+
+REPO = Path(__file__).resolve().parents[1]
+KEY = bytes(range(32))
+TARGETS = {"rss_kib": 25 * 1024, "cpu_percent": 3.0, "jitter_p99_us": 1000}
+HORIZON = 10
+TS = 0.02
+
+
+def _cpu_ticks(pid: int) -> int:
+    # Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
+def _memory_kib(pid: int) -> dict[str, int]:
+    out = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+def _config(tmp: Path, cloud_port: int, link: Path) -> Path:
+    key = tmp / "node.key"
+    key.write_text(KEY.hex() + "\n")
+    key.chmod(0o600)
+    path = tmp / "edge.toml"
+    path.write_text(
+        f'node_id = 1\nkey_id = 1\nkey_file = "node.key"\nsample_period_s = {TS}\n'
+        f'[cloud]\nhost = "127.0.0.1"\nport = {cloud_port}\n'
+        '[local]\nhost = "127.0.0.1"\n'
+        f'[serial]\nport = "{link}"\n'
+        "[actuator]\nmin_rad = -0.7\nmax_rad = 0.7\n"
+        f'[session]\ncounter_file = "{tmp / "counter"}"\n'
+    )
+    return path
+
+
+async def _wait_ready(notify: socket.socket, daemon: asyncio.subprocess.Process) -> None:
+    loop = asyncio.get_running_loop()
+    while True:
+        message = await asyncio.wait_for(loop.sock_recv(notify, 4096), 30.0)
+        if b"READY=1" in message.split(b"\n"):
+            return
+        if daemon.returncode is not None:
+            raise RuntimeError(f"daemon exited with {daemon.returncode} before READY")
+
+
+async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dict[str, object]:
+    """Run the daemon for ``duration`` s once READY; the figures (keys: module docstring)."""
+    loop = asyncio.get_running_loop()
+    load = os.getloadavg()[0]
+    cloud = FakeCloud(
+        {1: (1, KEY)},
+        PidAnswer(Pid(PidParams(u_min=-0.7, u_max=0.7)), 0.2, TS, HORIZON),
+        delay_s=cloud_delay_s,
+        horizon=HORIZON,
+        mode=Mode.PID,
+    )
+    transport, _ = await loop.create_datagram_endpoint(lambda: cloud, local_addr=("127.0.0.1", 0))
+    with tempfile.TemporaryDirectory(prefix="dpccs-fp", dir="/tmp") as name:
+        tmp = Path(name)
+        notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        notify.bind(str(tmp / "notify"))
+        notify.setblocking(False)
+        link = tmp / "tty"
+        drive = await asyncio.create_subprocess_exec(
+            *(sys.executable, "-m", "edge_daemon.fake_drive", "--link", str(link)),
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+        )
+        daemon: asyncio.subprocess.Process | None = None
+        try:
+            assert drive.stdout is not None
+            await asyncio.wait_for(drive.stdout.readline(), 30.0)  # the path: the pty is up
+            config = _config(tmp, transport.get_extra_info("sockname")[1], link)
+            env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
+            env |= {"NOTIFY_SOCKET": str(tmp / "notify"), "WATCHDOG_USEC": "2000000"}
+            daemon = await asyncio.create_subprocess_exec(
+                *(sys.executable, "-m", "edge_daemon.cli", "--config", str(config)),
+                *("--event-loop", event_loop),
+                cwd=REPO,
+                env=env,
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+            )
+            await _wait_ready(notify, daemon)
+            cpu0, wall0 = _cpu_ticks(daemon.pid), time.monotonic()
+            await asyncio.sleep(duration)  # the measured window, not a synchronisation
+            cpu1, wall1 = _cpu_ticks(daemon.pid), time.monotonic()
+            memory = _memory_kib(daemon.pid)
+            daemon.send_signal(signal.SIGTERM)
+            _, err = await asyncio.wait_for(daemon.communicate(), 30.0)
+            if daemon.returncode != 0:
+                raise RuntimeError(f"daemon exited with {daemon.returncode}: {err.decode()}")
+        finally:
+            for proc in (daemon, drive):
+                if proc is not None and proc.returncode is None:
+                    proc.kill()
+                    await proc.wait()
+            notify.close()
+            transport.close()
+    (line,) = [ln for ln in err.decode().splitlines() if " stats {" in ln]
+    stats = json.loads(line[line.index("{") :])
+    jitter, rtt, measured = stats["jitter"], stats["serial_rtt"], stats["measurements"]
+    cpu_percent = 100.0 * (cpu1 - cpu0) / os.sysconf("SC_CLK_TCK") / (wall1 - wall0)
+    result: dict[str, object] = {
+        "duration_s": round(wall1 - wall0, 3),
+        "period_s": stats["period_s"],
+        "loop": stats["loop"],
+        "rss_kib": memory["VmRSS"],
+        "hwm_kib": memory["VmHWM"],
+        "cpu_percent": round(cpu_percent, 2),
+        "jitter_p50_us": jitter["p50_us"],
+        "jitter_p99_us": jitter["p99_us"],
+        "jitter_max_us": jitter["max_us"],
+        "ticks": stats["ticks"],
+        "skipped": stats["skipped"],
+        "serial_rtt_p50_us": rtt["p50_us"],
+        "serial_rtt_p99_us": rtt["p99_us"],
+        "reused": measured["reused"],
+        "held": measured["held"],
+        "targets": TARGETS,
+        "met": {
+            "rss": memory["VmRSS"] <= TARGETS["rss_kib"],
+            "cpu": cpu_percent <= TARGETS["cpu_percent"],
+            "jitter": jitter["p99_us"] <= TARGETS["jitter_p99_us"],
+        },
+        "cpus": len(os.sched_getaffinity(0)),
+        "load_1min": load,
+    }
+    return result
+
+
+def _report(r: dict[str, object]) -> str:
+    met = r["met"]
+    assert isinstance(met, dict)
+
+    def verdict(key: str) -> str:
+        return "met" if met[key] else "NOT met"
+
+    def ms(us: object) -> str:
+        assert isinstance(us, int)
+        return f"{us / 1000:.2f} ms"
+
+    rss, hwm = r["rss_kib"], r["hwm_kib"]
+    assert isinstance(rss, int) and isinstance(hwm, int)
+    return "\n".join(
+        (
+            f"edge daemon over {r['duration_s']} s at {1 / float(str(r['period_s'])):g} Hz "
+            f"({r['loop']}; {r['cpus']} CPUs, load {r['load_1min']:.2f} at start)",
+            f"  RSS          {rss / 1024:.1f} MiB (peak {hwm / 1024:.1f} MiB)"
+            f"    target <= 25 MiB: {verdict('rss')}",
+            f"  CPU          {r['cpu_percent']} % of one core    target <= 3 %: {verdict('cpu')}",
+            f"  tick jitter  p50 {ms(r['jitter_p50_us'])}, p99 {ms(r['jitter_p99_us'])}, "
+            f"max {ms(r['jitter_max_us'])}    target p99 <= 1 ms: {verdict('jitter')}",
+            f"  serial rtt   p50 {ms(r['serial_rtt_p50_us'])}, p99 {ms(r['serial_rtt_p99_us'])}",
+            f"  ticks {r['ticks']} (skipped {r['skipped']}), y reused {r['reused']}, "
+            f"held {r['held']}",
+        )
+    )
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description="Footprint of the edge daemon: RSS, CPU share at 50 Hz, tick jitter."
+    )
+    parser.add_argument("--duration", type=float, default=30.0, help="measured window (s)")
+    parser.add_argument(
+        "--cloud-delay-ms", type=float, default=20.0, help="delay of each cloud answer"
+    )
+    parser.add_argument(
+        "--event-loop", choices=EVENT_LOOPS, default="auto", help="the daemon's --event-loop"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    result = asyncio.run(measure(args.duration, args.cloud_delay_ms / 1000, args.event_loop))
+    print(json.dumps(result) if args.json else _report(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""``dpccs-edge``: the command line of the edge daemon.
+
+Exit status: 0 after a clean stop (SIGTERM, SIGINT) or a passing ``--check``;
+1 if the daemon cannot start (cloud address, socket, counter file); 2 for an
+unusable configuration or command line. Errors are one line on stderr, no
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from common.config import ConfigError, EdgeConfig, load_edge_config
+from edge_daemon.daemon import EVENT_LOOPS, StartupError, run, stats_log
+
+_PROG = "dpccs-edge"
+# syslog priorities, which journald reads from a "<N>" prefix on each stderr line.
+_PRIORITY = {
+    logging.DEBUG: 7,
+    logging.INFO: 6,
+    logging.WARNING: 4,
+    logging.ERROR: 3,
+    logging.CRITICAL: 2,
+}
+
+
+class _JournalFormatter(logging.Formatter):
+    """``<priority>message``: journald keeps the level and adds the time itself."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"<{_PRIORITY.get(record.levelno, 6)}>{super().format(record)}"
+
+
+def _setup_logging(level: str) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    if os.environ.get("JOURNAL_STREAM"):  # set by systemd when stderr goes to the journal
+        handler.setFormatter(_JournalFormatter("%(message)s"))
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    root.setLevel(level.upper())
+    stats_log.setLevel(logging.INFO)
+
+
+def _seconds(text: str) -> float:
+    value = float(text)
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds >= 0, got {text}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=_PROG,
+        description="DPCCS edge daemon: reads the ball position from the servo drive over "
+        "RS232 every sample period, applies the cloud's delay-compensated control "
+        "sequence (or the local fallback PID when the cloud is silent), and reports "
+        "each sample to the cloud over UDP. Runs under systemd (Type=notify, watchdog) "
+        "or from a shell. See docs/edge.md.",
+        epilog="Signals: SIGTERM/SIGINT stop safely (SAFE to the drive, GOODBYE to the cloud, "
+        "exit 0); SIGUSR1 logs one 'stats {json}' line. Try it against the fake drive: "
+        "docs/edge.md, 'Running it by hand'.",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        required=True,
+        metavar="FILE",
+        help="edge configuration (TOML), e.g. /etc/dpccs/edge.toml; keys in "
+        "docs/configuration.md, example in examples/edge.toml",
+    )
+    p.add_argument(
+        "--log-level",
+        choices=("debug", "info", "warning", "error"),
+        default="info",
+        help="least severe messages logged to stderr (default: info; nothing is logged per tick)",
+    )
+    p.add_argument(
+        "--event-loop",
+        choices=EVENT_LOOPS,
+        default="auto",
+        help="auto (default): uvloop if installed, else asyncio's own loop; asyncio "
+        "uses about 2 MB less memory, uvloop slightly less CPU",
+    )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="only load and check the configuration and its key file, print a summary, "
+        "exit 0 (the cloud's name is not resolved, the port not opened)",
+    )
+    p.add_argument(
+        "--diagnostic-stall",
+        type=_seconds,
+        default=0.0,
+        metavar="SECONDS",
+        help="diagnostic: on SIGUSR2, block the control loop for SECONDS, so the watchdog "
+        "pings stop and systemd restarts the service (default 0: SIGUSR2 is ignored)",
+    )
+    return p
+
+
+def _summary(path: Path, config: EdgeConfig) -> str:
+    serial, actuator = config.serial, config.actuator
+    silence = config.compensator.silence_limit_s
+    return (
+        f"{path}: OK: node {config.node_id} (key {config.key_id}) -> cloud "
+        f"{config.cloud.host}:{config.cloud.port}; drive {serial.port} at "
+        f"{serial.baudrate} {serial.bytesize}{serial.parity}{serial.stopbits}; "
+        f"Ts {config.sample_period_s * 1e3:g} ms; compensator {config.compensator.policy.value}, "
+        f"silence limit {'sequence length' if silence is None else f'{silence:g} s'}; "
+        f"limits [{actuator.min_rad:g}, {actuator.max_rad:g}] rad, safe {actuator.safe_rad:g} rad"
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``dpccs-edge``; returns the exit status."""
+    args = _parser().parse_args(argv)
+    try:
+        config = load_edge_config(args.config)
+    except ConfigError as exc:
+        print(f"{_PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    if args.check:
+        print(_summary(args.config, config))
+        return 0
+    _setup_logging(args.log_level)
+    try:
+        return run(config, event_loop=args.event_loop, diagnostic_stall_s=args.diagnostic_stall)
+    except StartupError as exc:
+        logging.getLogger("dpccs.edge").error("%s: cannot start: %s", _PROG, exc)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

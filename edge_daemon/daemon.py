@@ -1,0 +1,825 @@
+"""The edge daemon: one plant's RS232 loop, delay compensation and cloud link on one event loop.
+
+This module is the I/O shell; the decisions are made by sans-I/O parts:
+:class:`~edge_daemon.core.EdgeCore` (session, compensator, fallback PID),
+:class:`~edge_daemon.sampling.DriveSampler` (the tick's exchange with the
+drive) and :class:`~edge_daemon.ticker.TickSchedule` (which tick is due, its
+lateness, skipped ticks). The adapters are
+:class:`~edge_daemon.timer.PeriodicTimer` (the tick's wake-up),
+:class:`~edge_daemon.drive.DriveLink` (the serial port),
+:class:`~edge_daemon.notify.Notifier` (sd_notify) and one connected UDP socket.
+
+Per tick (``docs/edge.md`` has the whole story)::
+
+    timer ─▶ watchdog ping, reopen the port if due, session timers,
+             PING(2k) ─▶ drive ... REPORT(2k) or serial.timeout_s
+    answer ─▶ EdgeCore.tick(k, y) ─▶ COMMAND(2k+1, u) ─▶ sample(s) to the cloud
+
+Signals: SIGTERM and SIGINT stop (the configured safe angle, then SAFE, to the
+drive; GOODBYE to the cloud; ``STOPPING=1``; exit 0); SIGUSR1 logs a
+``stats {json}`` line; SIGUSR2 blocks the loop for ``diagnostic_stall_s`` when
+that is set (a diagnostic, to watch the systemd watchdog fire), and is ignored
+otherwise.
+
+Nothing raised inside a callback stops the loop: it is logged and counted in
+``loop_errors`` (the stats), so a bug costs a tick, not the plant.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import dataclasses
+import gc
+import ipaddress
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from common.compensator import Compensator
+from common.config import EdgeConfig
+from common.pid import Pid
+from common.protocol import Mode, NetTuple, Source
+from common.replay import EPOCH_MAX
+from common.session import Bound, EdgeSession, Rejected
+from edge_daemon.core import EdgeCore, TickResult
+from edge_daemon.drive import DriveLink, LinkChange, LinkState, SerialConfig
+from edge_daemon.drive_protocol import Frame, Report, Status
+from edge_daemon.notify import Notifier
+from edge_daemon.sampling import DriveSampler, Histogram, ReadingKind
+from edge_daemon.ticker import Tick, TickSchedule
+from edge_daemon.timer import PeriodicTimer
+
+_log = logging.getLogger("dpccs.edge")
+#: Stats lines go out whatever the log level (they are asked for: SIGUSR1, exit).
+stats_log = logging.getLogger("dpccs.edge.stats")
+
+#: HELLO's software field (at most 16 bytes).
+SOFTWARE = "dpccs-edge"
+#: STATUS= lines at most this often.
+STATUS_INTERVAL_S = 1.0
+#: At stop, how long to wait for the drive to confirm the SAFE.
+SAFE_CONFIRM_S = 0.25
+#: Warn once if the drive has not answered this long after start.
+DRIVE_SILENT_WARNING_S = 5.0
+#: Largest datagram read whole from the cloud socket (the protocol's are at most 1200).
+UDP_RECEIVE_BYTES = 4096
+#: Mode-switch log lines per minute; the rest are counted (samples carry every switch).
+SWITCH_LOG_PER_MINUTE = 20
+#: Drive status bits worth a log line when they change (SAFE comes and goes by design).
+_END_STOP = int(Status.END_STOP)
+_NOTABLE_STATUS = (
+    Status.END_STOP,
+    Status.SERVO_FAULT,
+    Status.STALLED,
+    Status.CMD_TIMEOUT,
+    Status.CLAMPED,
+)
+
+
+class StartupError(Exception):
+    """The daemon cannot start; the message is one line naming what and why."""
+
+
+def counter_epoch(path: Path | None, wall_s: float) -> int:
+    """The uplink counter epoch of this run (high 32 bits of every counter).
+
+    Without ``path``: the wall clock at start, in whole seconds, which grows
+    across restarts as long as the clock does. With ``path``
+    (``session.counter_file``): ``max(stored + 1, wall clock)``, written through
+    (temporary file, fsync, rename) before the first packet, so it grows across
+    restarts even on a board whose clock starts at 1970 after every power cut.
+
+    Raises
+    ------
+    StartupError
+        The file cannot be read or written, or holds something else than an
+        epoch; the message names the file and the key.
+    """
+    wall = int(wall_s)
+    if path is None:
+        return wall
+    where = f"{path}: session.counter_file"
+    try:
+        text: str | None = path.read_text(encoding="ascii")
+    except FileNotFoundError:
+        text = None  # first start
+    except (OSError, UnicodeDecodeError) as exc:
+        raise StartupError(f"{where}: cannot read: {exc}") from None
+    epoch = wall
+    if text is not None:
+        try:
+            stored = int(text.strip())
+        except ValueError:
+            stored = -1
+        if not 0 <= stored < EPOCH_MAX:
+            raise StartupError(
+                f"{where}: holds {text.strip()[:24]!r}, not an epoch in 0..{EPOCH_MAX - 1}; "
+                "remove the file to start again from the wall clock"
+            )
+        epoch = max(stored + 1, wall)
+    if epoch > EPOCH_MAX:
+        raise StartupError(f"{where}: epoch {epoch} beyond {EPOCH_MAX}")
+    temporary = path.with_name(f".{path.name}.tmp")
+    try:
+        fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            os.write(fd, f"{epoch}\n".encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(temporary, path)
+        directory = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(directory)  # the rename itself must survive a power cut
+        finally:
+            os.close(directory)
+    except OSError as exc:
+        raise StartupError(
+            f"{where}: cannot write: {exc.strerror} (the unit's StateDirectory= "
+            "provides /var/lib/dpccs; elsewhere create the directory first)"
+        ) from None
+    return epoch
+
+
+def _open_uplink(config: EdgeConfig) -> socket.socket:
+    """Resolve the cloud once and return a UDP socket bound locally and connected to it."""
+    family = (
+        socket.AF_INET6 if ipaddress.ip_address(config.local.host).version == 6 else socket.AF_INET
+    )
+    cloud = config.cloud
+    try:
+        infos = socket.getaddrinfo(cloud.host, cloud.port, family, socket.SOCK_DGRAM)
+    except OSError as exc:
+        version = "IPv6" if family == socket.AF_INET6 else "IPv4"
+        raise StartupError(
+            f"cannot resolve cloud.host {cloud.host!r} to an {version} address "
+            f"(local.host is {config.local.host}): {exc}"
+        ) from None
+    remote = infos[0][4]
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    try:
+        sock.setblocking(False)
+        try:
+            sock.bind((config.local.host, config.local.port))
+        except OSError as exc:
+            raise StartupError(
+                f"cannot bind local {config.local.host}:{config.local.port}: {exc.strerror}"
+            ) from None
+        try:
+            # Connected: the kernel drops datagrams from anyone else, and send needs no address.
+            sock.connect(remote)
+        except OSError as exc:
+            raise StartupError(
+                f"cannot reach cloud {cloud.host} ({remote[0]}) port {cloud.port}: {exc.strerror}"
+            ) from None
+    except BaseException:
+        sock.close()
+        raise
+    return sock
+
+
+def build_core(
+    config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: int, software: str = SOFTWARE
+) -> EdgeCore:
+    """The plant's :class:`EdgeCore` as the configuration describes it."""
+    limits = config.actuator.limits()
+    session = EdgeSession(
+        node_id=config.node_id,
+        key_id=config.key_id,
+        key=config.key_file.secret,
+        cloud=cloud,
+        internal=internal,
+        sample_period_us=config.sample_period_ns // 1000,
+        counter_epoch=epoch,
+        software=software,
+        hello_interval_s=config.session.hello_interval_s,
+        retry_s=config.session.hello_retry_s,
+        retry_max_s=config.session.hello_retry_max_s,
+    )
+    compensator = Compensator(
+        config.sample_period_ns, limits, config.compensator.policy, config.silence_limit_ns
+    )
+    return EdgeCore(
+        session=session,
+        compensator=compensator,
+        fallback=Pid(config.fallback.params(limits)),
+        reference=config.fallback.reference_m,
+        sample_period_ns=config.sample_period_ns,
+    )
+
+
+@dataclasses.dataclass(slots=True)
+class _UdpCounters:
+    sent: int = 0
+    received: int = 0
+    errors: int = 0  # ICMP errors (port unreachable: cloud down) and failed sends
+    dropped: int = 0  # not sent: the socket's buffer was full (nothing is queued)
+
+
+class EdgeDaemon:
+    """One plant's daemon: call :meth:`run` on an event loop.
+
+    Parameters
+    ----------
+    config
+        The loaded configuration.
+    notifier
+        The service manager's socket; from the environment by default.
+    diagnostic_stall_s
+        If > 0, SIGUSR2 blocks the loop this long (a diagnostic: the watchdog
+        pings stop, so systemd restarts the service).
+    """
+
+    def __init__(
+        self,
+        config: EdgeConfig,
+        *,
+        notifier: Notifier | None = None,
+        diagnostic_stall_s: float = 0.0,
+    ) -> None:
+        self._config = config
+        self._notifier = notifier if notifier is not None else Notifier()
+        self._stall_s = diagnostic_stall_s
+        self._period_s = config.sample_period_ns / 1e9
+        self._limits = config.actuator.limits()
+        self._sampler = DriveSampler()
+        self._jitter = Histogram()
+        self._udp = _UdpCounters()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._core: EdgeCore | None = None
+        self._link: DriveLink | None = None
+        self._sock: socket.socket | None = None
+        self._schedule: TickSchedule | None = None
+        self._timer: PeriodicTimer | None = None
+        self._stop: asyncio.Future[str] | None = None
+        self._stop_at: float | None = None
+        self._open_tick: Tick | None = None
+        self._reply_deadline = 0.0
+        self._reply_timer: asyncio.TimerHandle | None = None
+        self._started_at = 0.0
+        self._last_k = -1
+        self._ticks = 0
+        self._ticks_disconnected = 0
+        self._ready = False
+        self._warned_silent_drive = False
+        self._last_ping = -math.inf
+        self._pings = 0
+        self._last_status = -math.inf
+        self._drive_status = 0  # bits of the last REPORT, as int (IntFlag arithmetic is slow)
+        self._end_stop_reports = 0
+        self._unexpected_frames = 0
+        self._mapped: NetTuple | None = None
+        self._cloud = NetTuple("", 0)  # the connected peer, as the session names it
+        self._cloud_addr: tuple[object, ...] = ()  # ... and as recvfrom gives it
+        self._udp_error_logged = False
+        self._switch_log_window = -math.inf
+        self._switch_logs = 0
+        self._switches_unlogged = 0
+        self._loop_errors = 0
+        self._safe_seq: int | None = None
+        self._safe_confirmed: asyncio.Future[None] | None = None
+        self._shutdown_s: float | None = None
+
+    # ------------------------------------------------------------------ life cycle
+
+    async def run(self) -> int:
+        """Start, control until SIGTERM/SIGINT, stop safely; returns the exit status (0).
+
+        Raises
+        ------
+        StartupError
+            The socket, the counter file or the timer could not be set up.
+        """
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        loop.set_exception_handler(self._on_loop_exception)
+        self._stop = loop.create_future()
+        try:
+            self._start(loop)
+            reason = await self._stop
+            await self._shutdown(reason)
+        finally:
+            self._release()
+        return 0
+
+    def _start(self, loop: asyncio.AbstractEventLoop) -> None:
+        config = self._config
+        self._sock = sock = _open_uplink(config)
+        local, remote = sock.getsockname(), sock.getpeername()
+        cloud, internal = NetTuple(remote[0], remote[1]), NetTuple(local[0], local[1])
+        self._cloud, self._cloud_addr = cloud, tuple(remote)
+        epoch = counter_epoch(config.session.counter_file, time.time())
+        self._core = core = build_core(config, cloud, internal, epoch)
+        loop.add_reader(sock.fileno(), self._on_readable)
+        serial_cfg = config.serial
+        self._link = DriveLink(
+            SerialConfig(
+                port=serial_cfg.port,
+                baudrate=serial_cfg.baudrate,
+                bytesize=serial_cfg.bytesize,
+                parity=serial_cfg.parity,
+                stopbits=serial_cfg.stopbits,
+                rtscts=serial_cfg.rtscts,
+                xonxoff=serial_cfg.xonxoff,
+                exclusive=serial_cfg.exclusive,
+            ),
+            loop,
+            self._on_frame,
+            self._on_link_change,
+        )
+        self._send_udp(core.start(time.monotonic_ns()))
+        # The first tick one period from now: the port opens at that tick.
+        start_ns = time.monotonic_ns() + config.sample_period_ns
+        self._started_at = start_ns / 1e9
+        self._schedule = TickSchedule(self._period_s, self._started_at)
+        try:
+            self._timer = PeriodicTimer(loop, start_ns, config.sample_period_ns, self._on_timer)
+        except OSError as exc:
+            raise StartupError(f"cannot create the tick timer: {exc}") from None
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(signum, self.request_stop, signal.Signals(signum).name)
+        loop.add_signal_handler(signal.SIGUSR1, self._dump_stats)
+        loop.add_signal_handler(signal.SIGUSR2, self._diagnostic_stall)
+        _log.info(
+            "started: node %d, cloud %s:%d (%s) from %s, drive %s, Ts %g ms, policy %s, "
+            "counter epoch %d, %s loop",
+            config.node_id,
+            config.cloud.host,
+            config.cloud.port,
+            cloud.host,
+            internal,
+            serial_cfg.port,
+            self._period_s * 1e3,
+            config.compensator.policy.value,
+            epoch,
+            _loop_name(loop),
+        )
+        self._notifier.status(f"starting: HELLO sent, waiting for the drive on {serial_cfg.port}")
+        _settle_memory()
+
+    def request_stop(self, reason: str = "stop requested") -> None:
+        """Begin the safe stop (SIGTERM, SIGINT); a second request is ignored."""
+        if self._stop is not None and not self._stop.done():
+            self._stop_at = time.monotonic()
+            self._stop.set_result(reason)
+
+    async def _shutdown(self, reason: str) -> None:
+        began = self._stop_at if self._stop_at is not None else time.monotonic()
+        _log.info("%s: commanding the safe angle, saying goodbye", reason)
+        # No tick may follow the SAFE with a COMMAND.
+        if self._timer is not None:
+            self._timer.close()
+            self._timer = None
+        self._cancel_reply_timer()
+        self._open_tick = None
+        loop = asyncio.get_running_loop()
+        confirmed = False
+        if self._link is not None:
+            # The configured safe angle at once, then SAFE: the drive holds its safe
+            # position (the same angle on a rig set up right) with no command watchdog
+            # to wait for.
+            after = self._last_k + 1
+            self._send_frame(self._sampler.command(after, self._limits.safe))
+            frame = self._sampler.safe(after + 1)
+            if self._send_frame(frame):
+                self._safe_seq = frame.seq
+                self._safe_confirmed = loop.create_future()
+        if self._core is not None:
+            self._send_udp([self._core.goodbye()])
+        self._notifier.stopping(f"stopping ({reason}): safe angle commanded, goodbye sent")
+        if self._safe_confirmed is not None:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._safe_confirmed, SAFE_CONFIRM_S)
+                confirmed = True
+        if confirmed:
+            _log.info("drive confirmed the safe angle")
+        else:
+            _log.warning("drive did not confirm the SAFE; its own command watchdog levels the beam")
+        self._shutdown_s = time.monotonic() - began
+        stats = self.stats()
+        stats["safe_confirmed"] = confirmed
+        stats_log.info("stats %s", json.dumps(stats, sort_keys=True))
+
+    def _release(self) -> None:
+        if self._timer is not None:
+            self._timer.close()
+            self._timer = None
+        self._cancel_reply_timer()
+        if self._link is not None:
+            self._link.close()
+        if self._sock is not None:
+            assert self._loop is not None
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
+        self._notifier.close()
+
+    # ------------------------------------------------------------------ the tick
+
+    def _on_timer(self, expiries: int) -> None:
+        try:
+            schedule, link = self._schedule, self._link
+            assert schedule is not None and link is not None
+            # The kernel says a deadline passed; a float rounding must not make it "not yet".
+            now = max(time.monotonic(), schedule.next_deadline)
+            tick = schedule.wake(now)
+            if tick is None:
+                return
+            if self._open_tick is not None:  # held up past the reply deadline: close it first
+                self._finish()
+            self._ticks += 1
+            self._last_k = tick.k
+            self._jitter.add(tick.lateness)
+            self._watchdog(now)
+            if link.poll(now) is LinkState.DISCONNECTED:
+                self._ticks_disconnected += 1
+            self._poll_session(time.monotonic_ns())
+            self._open_tick = tick
+            frame = self._sampler.request(tick.k)
+            if self._send_frame(frame):
+                timeout = self._config.serial.timeout_s
+                self._reply_deadline = now + timeout
+                assert self._loop is not None
+                self._reply_timer = self._loop.call_later(timeout, self._on_reply_timeout)
+            else:
+                self._finish()
+            self._status(now)
+        except Exception:
+            self._internal_error("tick")
+
+    def _on_reply_timeout(self) -> None:
+        try:
+            self._reply_timer = None
+            remaining = self._reply_deadline - time.monotonic()
+            if remaining > 2e-4:  # uvloop's millisecond timers fire early
+                assert self._loop is not None
+                self._reply_timer = self._loop.call_later(remaining, self._on_reply_timeout)
+                return
+            if self._open_tick is not None:
+                self._finish()
+        except Exception:
+            self._internal_error("reply timeout")
+
+    def _finish(self) -> None:
+        """Close the open tick: decide u(k) on its measurement and send it out."""
+        tick, self._open_tick = self._open_tick, None
+        self._cancel_reply_timer()
+        core = self._core
+        assert tick is not None and core is not None
+        reading = self._sampler.close()
+        if reading.kind is ReadingKind.HOLD:
+            if reading.entered_hold:
+                _log.warning(
+                    "drive: no answer for %d ticks: SAFE commanded, samples paused",
+                    reading.misses,
+                )
+                self._send_frame(self._sampler.safe(tick.k))
+            elif (
+                not self._ready
+                and not self._warned_silent_drive
+                and time.monotonic() - self._started_at > DRIVE_SILENT_WARNING_S
+            ):
+                self._warned_silent_drive = True
+                _log.warning(
+                    "drive: no answer on %s yet (port %s)",
+                    self._config.serial.port,
+                    "open" if self._link_connected() else "closed",
+                )
+            return
+        report = reading.report
+        assert report is not None
+        if reading.left_hold:
+            # Take over from what the gear actually does, derivative restarted on the new y:
+            # the first command after a hold continues from there.
+            core.fallback.track(
+                self._limits.clamp(report.angle_rad), core.reference, report.position_m
+            )
+            if self._ready:
+                _log.info("drive: answering again")
+            else:
+                self._mark_ready()
+        rtt = self._sampler.last_rtt
+        result = core.tick(
+            tick.k,
+            report.position_m,
+            time.monotonic_ns(),
+            jitter_ns=round(tick.lateness * 1e9),
+            serial_rtt_ns=None if rtt is None else round(rtt * 1e9),
+        )
+        self._send_frame(self._sampler.command(tick.k, result.u))
+        self._send_udp(result.datagrams)
+        if result.switch is not None:
+            self._log_switch(result)
+
+    def _mark_ready(self) -> None:
+        self._ready = True
+        assert self._core is not None
+        _log.info("ready: the drive answers on %s, HELLO sent", self._config.serial.port)
+        self._notifier.ready(self.status_text())
+
+    # ------------------------------------------------------------------ drive
+
+    def _link_connected(self) -> bool:
+        return self._link is not None and self._link.state is LinkState.CONNECTED
+
+    def _send_frame(self, frame: Frame) -> bool:
+        assert self._link is not None
+        if not self._link.send(frame):
+            return False
+        self._sampler.sent(frame.seq, time.monotonic())
+        return True
+
+    def _on_frame(self, frame: Frame, at: float) -> None:
+        try:
+            if not isinstance(frame, Report):
+                self._unexpected_frames += 1
+                return
+            answered = self._sampler.report(frame, at)
+            self._note_status(frame.status)
+            confirm = self._safe_confirmed
+            if frame.seq == self._safe_seq and confirm is not None and not confirm.done():
+                confirm.set_result(None)
+            if answered and self._open_tick is not None:
+                self._finish()
+        except Exception:
+            self._internal_error("drive frame")
+
+    def _note_status(self, status: Status) -> None:
+        bits = int(status)
+        if bits & _END_STOP:
+            self._end_stop_reports += 1
+        changed = bits ^ self._drive_status
+        self._drive_status = bits
+        if not changed:
+            return
+        for bit in _NOTABLE_STATUS:
+            if changed & bit:
+                if bits & bit:
+                    _log.warning("drive reports %s", bit.name)
+                else:
+                    _log.info("drive: %s cleared", bit.name)
+
+    def _on_link_change(self, change: LinkChange) -> None:
+        if change.state is LinkState.CONNECTED:
+            _log.info("drive: %s", change.reason)
+        else:
+            _log.warning("drive: %s; reopening with backoff, commanding nothing", change.reason)
+
+    # ------------------------------------------------------------------ cloud
+
+    def _on_readable(self) -> None:
+        sock = self._sock
+        assert sock is not None
+        # One datagram per wake-up: the reader is level-triggered, so a second one queued
+        # wakes the loop again, and the usual case costs no extra recvfrom for EAGAIN.
+        try:
+            data, addr = sock.recvfrom(UDP_RECEIVE_BYTES)
+        except BlockingIOError:
+            return
+        except OSError as exc:  # a connected UDP socket reports ICMP errors here
+            self._on_udp_error(exc)
+            return
+        self._on_datagram(data, addr)
+
+    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            core = self._core
+            assert core is not None
+            self._udp.received += 1
+            self._udp_error_logged = False
+            now_ns = time.monotonic_ns()
+            # Connected: datagrams come from the peer, whose tuple is built once.
+            if addr == self._cloud_addr:
+                source = self._cloud
+            else:
+                source = NetTuple(str(addr[0]), int(addr[1]))
+            for event in core.receive(data, source, now_ns):
+                if isinstance(event, Bound):
+                    if event.mapped != self._mapped:
+                        self._mapped = event.mapped
+                        nat = " (behind a NAT)" if event.nat_detected else ""
+                        _log.info("bound: the cloud sees us at %s%s", event.mapped, nat)
+                elif isinstance(event, Rejected):
+                    self._mapped = None
+                    _log.warning("cloud rejected us: %s", event.reason.name)
+            self._poll_session(now_ns)
+        except Exception:
+            self._internal_error("datagram")
+
+    def _on_udp_error(self, exc: OSError) -> None:
+        self._udp.errors += 1
+        if not self._udp_error_logged:
+            self._udp_error_logged = True
+            _log.warning("cloud socket: %s (logged once until the cloud answers)", exc)
+
+    def _send_udp(self, datagrams: list[bytes]) -> None:
+        sock = self._sock
+        assert sock is not None
+        for datagram in datagrams:
+            try:
+                sock.send(datagram)
+            except BlockingIOError:
+                self._udp.dropped += 1  # a sample queued behind others would arrive stale
+            except OSError as exc:
+                self._on_udp_error(exc)
+            else:
+                self._udp.sent += 1
+
+    def _poll_session(self, now_ns: int) -> None:
+        core = self._core
+        assert core is not None
+        due = core.next_timer_ns()
+        if due is not None and now_ns >= due:
+            self._send_udp(core.poll(now_ns))
+
+    # ------------------------------------------------------------------ reporting
+
+    def _watchdog(self, now: float) -> None:
+        interval = self._notifier.watchdog_interval_s
+        # A quarter of WATCHDOG_USEC: two pings may be lost before systemd gives up.
+        if interval is not None and now - self._last_ping >= interval / 4:
+            self._last_ping = now
+            self._pings += 1
+            self._notifier.watchdog()
+
+    def _status(self, now: float) -> None:
+        if self._ready and now - self._last_status >= STATUS_INTERVAL_S:
+            self._last_status = now
+            self._notifier.status(self.status_text())
+
+    def status_text(self) -> str:
+        """The STATUS= line: who controls the plant, the cloud link, the drive."""
+        assert self._core is not None
+        if not self._link_connected():
+            drive = "drive disconnected, reconnecting"
+        elif self._sampler.holding:
+            drive = f"drive silent {self._sampler.misses} ticks, holding safe"
+        else:
+            rtt = self._sampler.last_rtt
+            drive = "drive ok" + ("" if rtt is None else f", rtt {rtt * 1e3:.1f} ms")
+        return f"{self._core.status_line()}; {drive}"
+
+    def _log_switch(self, result: TickResult) -> None:
+        switch = result.switch
+        assert switch is not None
+        now = time.monotonic()
+        if now - self._switch_log_window >= 60.0:
+            self._switch_log_window, self._switch_logs = now, 0
+        if self._switch_logs >= SWITCH_LOG_PER_MINUTE:
+            self._switches_unlogged += 1
+            return
+        self._switch_logs += 1
+        why = ""
+        if switch.new is Mode.FALLBACK:
+            source = result.choice.source
+            why = " (sequence exhausted)" if source is Source.EXHAUSTED else " (cloud silent)"
+            if switch.old is Mode.HOLD:
+                why = " (waiting for the cloud)"
+        unlogged = f" [{self._switches_unlogged} switches not logged]"
+        _log.info(
+            "control: %s -> %s at k=%d%s%s",
+            switch.old.name,
+            switch.new.name,
+            switch.k,
+            why,
+            unlogged if self._switches_unlogged else "",
+        )
+        self._switches_unlogged = 0
+
+    def stats(self) -> dict[str, object]:
+        """Every counter of the run, as one JSON-ready dict (``docs/edge.md`` lists the keys)."""
+        now = time.monotonic()
+        schedule = self._schedule
+        out: dict[str, object] = {
+            "loop": _loop_name(self._loop),
+            "period_s": self._period_s,
+            "elapsed_s": round(now - self._started_at, 6) if schedule is not None else 0.0,
+            "ticks": self._ticks,
+            "skipped": schedule.skipped if schedule is not None else 0,
+            "last_k": self._last_k,
+            "ticks_disconnected": self._ticks_disconnected,
+            "jitter": self._jitter.summary_us(),
+            "serial_rtt": self._sampler.rtt.summary_us(),
+            "measurements": {
+                **dataclasses.asdict(self._sampler.counters),
+                "answers_lost": self._sampler.roundtrip.lost,
+                "answers_unmatched": self._sampler.roundtrip.unmatched,
+            },
+            "udp": dataclasses.asdict(self._udp),
+            "watchdog_pings": self._pings,
+            "notify_failures": self._notifier.failures,
+            "ready": self._ready,
+            "loop_errors": self._loop_errors,
+            "shutdown_s": self._shutdown_s,
+        }
+        if self._link is not None:
+            out["drive"] = {
+                "state": self._link.state.value,
+                **dataclasses.asdict(self._link.stats),
+                "parser": dataclasses.asdict(self._link.parser_stats),
+                "end_stop_reports": self._end_stop_reports,
+                "unexpected_frames": self._unexpected_frames,
+            }
+        if self._core is not None:
+            counters = self._core.counters
+            out["edge"] = {
+                "mode": self._core.mode.name,
+                "bound": self._core.session.bound,
+                "ticks": counters.ticks,
+                "samples_sent": counters.samples_sent,
+                "controls_accepted": counters.controls_accepted,
+                "controls_ignored": counters.controls_ignored,
+                "fallback_entries": counters.fallback_entries,
+                "fallback_ticks": counters.fallback_ticks,
+                "rejects": counters.rejects,
+                "drops": {r.value: n for r, n in counters.drops.items() if n},
+            }
+            out["compensator"] = dataclasses.asdict(self._core.compensator.counters)
+        return out
+
+    def _dump_stats(self) -> None:
+        try:
+            stats_log.info("stats %s", json.dumps(self.stats(), sort_keys=True))
+        except Exception:
+            self._internal_error("stats")
+
+    def _diagnostic_stall(self) -> None:
+        if self._stall_s <= 0:
+            _log.info("SIGUSR2 ignored (no --diagnostic-stall)")
+            return
+        _log.warning("diagnostic stall: blocking the loop for %g s (SIGUSR2)", self._stall_s)
+        self._notifier.status(f"diagnostic stall: loop blocked for {self._stall_s:g} s")
+        time.sleep(self._stall_s)  # the point: nothing runs, no watchdog ping
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _cancel_reply_timer(self) -> None:
+        if self._reply_timer is not None:
+            self._reply_timer.cancel()
+            self._reply_timer = None
+
+    def _internal_error(self, where: str) -> None:
+        """Called from ``except Exception`` in every callback: a bug costs a tick, not the plant."""
+        self._loop_errors += 1
+        # Logged in full at first, then rarely: the loop keeps its period either way.
+        if self._loop_errors <= 5 or self._loop_errors % 1000 == 0:
+            _log.exception("internal error in %s (#%d); loop goes on", where, self._loop_errors)
+
+    def _on_loop_exception(
+        self, loop: asyncio.AbstractEventLoop, context: dict[str, object]
+    ) -> None:
+        self._loop_errors += 1
+        _log.error("event loop: %s", context.get("message", context))
+
+
+def _settle_memory() -> None:
+    """Once started: keep the start-up objects out of the collector's way, return freed heap."""
+    gc.collect()
+    gc.freeze()  # full collections no longer walk every object the imports created
+    with contextlib.suppress(OSError, AttributeError):  # malloc_trim is glibc's
+        ctypes.CDLL(None).malloc_trim(0)
+
+
+def _loop_name(loop: asyncio.AbstractEventLoop | None) -> str:
+    if loop is None:
+        return "none"
+    return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"
+
+
+#: ``--event-loop`` choices: uvloop if installed (``auto``), or the one named.
+EVENT_LOOPS = ("auto", "uvloop", "asyncio")
+
+
+def run(config: EdgeConfig, *, event_loop: str = "auto", diagnostic_stall_s: float = 0.0) -> int:
+    """Run the daemon on the chosen event loop until it stops; the exit status.
+
+    ``auto`` takes uvloop when it is installed (slightly less CPU), else
+    asyncio's own loop (about 2 MB less resident memory).
+
+    Raises
+    ------
+    StartupError
+        As :meth:`EdgeDaemon.run`, or ``uvloop`` asked for and not installed.
+    """
+    if event_loop not in EVENT_LOOPS:
+        raise ValueError(f"event loop {event_loop!r} not one of {EVENT_LOOPS}")
+    factory: Callable[[], asyncio.AbstractEventLoop] | None = None
+    if event_loop != "asyncio":
+        try:
+            import uvloop
+        except ImportError:
+            if event_loop == "uvloop":
+                raise StartupError("uvloop is not installed (pip install uvloop)") from None
+        else:
+            factory = uvloop.new_event_loop
+    daemon = EdgeDaemon(config, diagnostic_stall_s=diagnostic_stall_s)
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(daemon.run())
