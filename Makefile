@@ -32,9 +32,13 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest
 
+# Each benchmark prints its figures and writes them as JSON to benchmarks/out/.
 bench: $(STAMP)
 	@mkdir -p benchmarks/out
-	$(PY) benchmarks/ddpc_step.py --json > benchmarks/out/ddpc_step.json
+	$(PY) benchmarks/ddpc_step.py --json | tee benchmarks/out/ddpc_step.json
+	$(PY) benchmarks/edge_footprint.py --json | tee benchmarks/out/edge_footprint.json
+	$(PY) benchmarks/telemetry_cost.py --json | tee benchmarks/out/telemetry_cost.json
+	$(PY) benchmarks/pool_capacity.py --json | tee benchmarks/out/pool_capacity.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
