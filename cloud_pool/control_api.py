@@ -1,0 +1,313 @@
+"""The operator endpoint: JSON lines over a Unix socket only the pool's user can open.
+
+Protocol: one request per line, one response per line, any number per connection.
+Requests are JSON objects with a ``cmd``:
+
+==========================================================  ==========================
+request                                                     ``result`` on success
+==========================================================  ==========================
+``{"cmd": "status"}``                                       pool and per-node figures
+``{"cmd": "set-reference", "node": 3, "value": 0.25}``      ``{"node": 3, "reference": 0.25}``
+``{"cmd": "set-mode", "node": 3, "mode": "pid"}``           ``{"node": 3, "mode": "pid"}``
+``{"cmd": "set-params", "node": 3, "params": {"lambda": 0.05}}``  the node's new settings
+``{"cmd": "drain"}``                                        ``{"draining": true, "binds": n}``
+``{"cmd": "stop"}``                                         ``{"stopping": true}``
+==========================================================  ==========================
+
+Responses are ``{"ok": true, "result": ...}`` or ``{"ok": false, "error": "..."}``.
+A bad request (not JSON, unknown command, wrong argument, a parameter out of
+range) gets an error response and the connection stays usable; nothing an
+operator sends can stop the pool except ``stop``.
+
+``set-params`` checks each key exactly as the configuration file does (the same
+field specs and cross-key rules of :class:`common.config.NodeConfig`), so a value
+the config file would refuse is refused here with the same message.
+
+Access: the socket file is created with mode 0600 inside a directory the pool
+owns, and each connection's peer credentials (``SO_PEERCRED``) must be the pool's
+own user or root.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import os
+import socket
+import stat
+import struct
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, Protocol
+
+from common.config import ConfigError, NodeConfig
+
+log = logging.getLogger(__name__)
+
+#: Longest request line accepted (bytes).
+MAX_LINE = 64 * 1024
+#: Connections served at once; more wait for the kernel's backlog.
+MAX_CLIENTS = 16
+#: Keys ``set-params`` refuses: they identify the node or must match its edge.
+FIXED_KEYS = frozenset({"id", "key_id", "key_file", "sample_period_s"})
+
+_PEERCRED = struct.Struct("3i")  # pid, uid, gid
+
+
+class Operator(Protocol):
+    """What the endpoint drives (the running :class:`cloud_pool.front.Front`)."""
+
+    def status(self) -> dict[str, Any]: ...
+
+    def set_reference(self, node: object, value: object) -> float: ...
+
+    def set_mode(self, node: object, mode: object) -> str: ...
+
+    def set_params(self, node: object, params: Mapping[str, object]) -> dict[str, Any]: ...
+
+    def drain(self) -> int: ...
+
+    def request_stop(self) -> None: ...
+
+
+class _Source:
+    """Stands for the configuration file in :class:`ConfigError` messages of ``set-params``."""
+
+    file = Path("set-params")
+
+    def error(self, key: str, problem: str) -> ConfigError:
+        return ConfigError("set-params", key, problem)
+
+
+def _toml_names() -> dict[str, dataclasses.Field[Any]]:
+    out: dict[str, dataclasses.Field[Any]] = {}
+    for f in dataclasses.fields(NodeConfig):
+        if "spec" in f.metadata:
+            out[f.metadata.get("toml") or f.name] = f
+    return out
+
+
+def settable_keys() -> list[str]:
+    """The node keys ``set-params`` accepts (the config file's names)."""
+    return sorted(set(_toml_names()) - FIXED_KEYS)
+
+
+def apply_node_params(node: NodeConfig, params: Mapping[str, object]) -> NodeConfig:
+    """A node's configuration with ``params`` applied, checked as the config file is.
+
+    Parameters
+    ----------
+    node
+        The current configuration.
+    params
+        Config-file key names (``lambda``, ``horizon``, ``pid_kp`` ...) and values.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key and what is allowed; nothing is applied then.
+    """
+    if not params:
+        raise ConfigError("set-params", "", "no key=value given")
+    names = _toml_names()
+    source = _Source()
+    changes: dict[str, object] = {}
+    for key, value in params.items():
+        f = names.get(key)
+        if f is None or key in FIXED_KEYS:
+            why = "cannot change at run time" if key in FIXED_KEYS else "unknown key"
+            allowed = ", ".join(settable_keys())
+            raise ConfigError("set-params", key, f"{why}; allowed keys: {allowed}")
+        # The config module's own field spec: same types, ranges and messages.
+        changes[f.name] = f.metadata["spec"].parse(value, source, key)
+    updated = dataclasses.replace(node, **changes)  # type: ignore[arg-type]
+    for key, problem in updated._check():
+        raise ConfigError("set-params", key, problem)
+    return updated
+
+
+def params_view(node: NodeConfig) -> dict[str, Any]:
+    """A node's settable keys and values, JSON-ready."""
+    names = _toml_names()
+    return {key: getattr(node, names[key].name) for key in settable_keys()}
+
+
+class CommandHandler:
+    """Requests in, responses out (sans-I/O).
+
+    Parameters
+    ----------
+    operator
+        What the commands act on.
+    """
+
+    def __init__(self, operator: Operator) -> None:
+        self._op = operator
+
+    def handle(self, line: bytes) -> dict[str, Any]:
+        """One request line; its response object. Never raises on bad input."""
+        try:
+            request = json.loads(line)
+        except (UnicodeDecodeError, ValueError) as err:
+            return {"ok": False, "error": f"request is not JSON: {err}"}
+        if not isinstance(request, dict) or not isinstance(request.get("cmd"), str):
+            return {"ok": False, "error": 'request must be a JSON object with a "cmd" string'}
+        cmd = request["cmd"]
+        handler = self._commands().get(cmd)
+        if handler is None:
+            known = ", ".join(sorted(self._commands()))
+            return {"ok": False, "error": f"unknown command {cmd!r}; commands: {known}"}
+        try:
+            return {"ok": True, "result": handler(request)}
+        except ConfigError as err:
+            where = f"{err.key}: " if err.key else ""
+            return {"ok": False, "error": f"{where}{err.problem}"}
+        except (ValueError, KeyError, TypeError, OverflowError) as err:
+            return {"ok": False, "error": str(err) or type(err).__name__}
+        except Exception as err:  # a bug of ours: answer and log it, keep serving
+            log.exception("control command %r failed", cmd)
+            return {"ok": False, "error": f"internal error: {err!r}"}
+
+    def _commands(self) -> dict[str, Callable[[dict[str, Any]], Any]]:
+        return {
+            "status": lambda _: self._op.status(),
+            "set-reference": self._set_reference,
+            "set-mode": self._set_mode,
+            "set-params": self._set_params,
+            "drain": lambda _: {"draining": True, "binds": self._op.drain()},
+            "stop": self._stop,
+        }
+
+    def _set_reference(self, req: dict[str, Any]) -> dict[str, Any]:
+        node = req.get("node")
+        return {"node": node, "reference": self._op.set_reference(node, req.get("value"))}
+
+    def _set_mode(self, req: dict[str, Any]) -> dict[str, Any]:
+        node = req.get("node")
+        return {"node": node, "mode": self._op.set_mode(node, req.get("mode"))}
+
+    def _set_params(self, req: dict[str, Any]) -> dict[str, Any]:
+        params = req.get("params")
+        if not isinstance(params, dict):
+            raise ValueError('"params" must be an object of key: value')
+        return self._op.set_params(req.get("node"), params)
+
+    def _stop(self, _: dict[str, Any]) -> dict[str, Any]:
+        self._op.request_stop()
+        return {"stopping": True}
+
+
+def _peer_allowed(sock: socket.socket) -> bool:
+    """Whether the connecting process runs as our user (or root)."""
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)
+    except OSError:
+        return False
+    _, uid, _ = _PEERCRED.unpack(raw)
+    return uid in (0, os.getuid())
+
+
+class ControlServer:
+    """The Unix socket server of :class:`CommandHandler`.
+
+    Parameters
+    ----------
+    path
+        Where the socket lives; its directory is created (mode 0700) if missing.
+    operator
+        What the commands act on.
+    after_command
+        Called after every command (the front flushes queued worker commands).
+    """
+
+    def __init__(self, path: Path, operator: Operator, after_command: Callable[[], None]) -> None:
+        self.path = path
+        self._handler = CommandHandler(operator)
+        self._after = after_command
+        self._server: asyncio.base_events.Server | None = None
+        self._slots = asyncio.Semaphore(MAX_CLIENTS)
+
+    def _claim_path(self) -> None:
+        """Refuse to start over another pool's live socket; clear a stale one."""
+        parent = self.path.parent
+        if not parent.exists():
+            parent.mkdir(mode=0o700, parents=True)
+        try:
+            st = os.lstat(self.path)
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(st.st_mode):
+            raise OSError(f"{self.path} exists and is not a socket; refusing to replace it")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.connect(os.fspath(self.path))
+        except OSError:
+            os.unlink(self.path)  # nobody listens: left over from a killed pool
+            return
+        finally:
+            probe.close()
+        raise OSError(f"another pool already listens on {self.path}")
+
+    async def start(self) -> None:
+        """Create the socket (mode 0600) and serve.
+
+        Raises
+        ------
+        OSError
+            The path cannot be used (another pool on it, not a socket, no permission).
+        """
+        self._claim_path()
+        old = os.umask(0o177)  # the socket is born 0600: no window with wider access
+        try:
+            self._server = await asyncio.start_unix_server(
+                self._client, path=os.fspath(self.path), limit=MAX_LINE
+            )
+        finally:
+            os.umask(old)
+        os.chmod(self.path, 0o600)
+
+    async def close(self) -> None:
+        """Stop serving and remove the socket file."""
+        if self._server is not None:
+            self._server.close()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._server.wait_closed(), 1.0)
+            self._server = None
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        sock = writer.get_extra_info("socket")
+        try:
+            if sock is None or not _peer_allowed(sock):
+                writer.write(b'{"ok": false, "error": "permission denied"}\n')
+                await writer.drain()
+                return
+            async with self._slots:
+                await self._serve(reader, writer)
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass  # the client went away
+        finally:
+            writer.close()
+            with contextlib.suppress(ConnectionError):
+                await writer.wait_closed()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        while True:
+            try:
+                line = await reader.readline()
+            except (asyncio.LimitOverrunError, ValueError):
+                writer.write(b'{"ok": false, "error": "request line too long"}\n')
+                await writer.drain()
+                return
+            if not line:
+                return
+            if not line.strip():
+                continue
+            response = self._handler.handle(line)
+            self._after()
+            writer.write(json.dumps(response).encode() + b"\n")
+            await writer.drain()

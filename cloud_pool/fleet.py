@@ -1,0 +1,658 @@
+"""The controllers of one worker process: Algorithm 2 for many nodes, stepped in batches.
+
+Per node the policy is :class:`cloud_pool.switching.SwitchingController`'s (PID bootstrap
+with optional PRBS dither while the window fills, an excitation check, a bumpless blend
+into DDPC, lost samples filled or the bootstrap restarted) and a test holds the two to the
+same sequences. One deliberate difference: the PID is not tracked sample by sample while
+DDPC runs (that would cost every node every step); when DDPC hands back (``set_mode`` PID,
+a numerical failure) the PID takes over from the input applied last. Otherwise what
+differs is the arithmetic's layout: the DDPC data of every node sharing
+``(N, j, lambda, mu)`` live in one :class:`~cloud_pool.ddpc.BatchedDdpc`, so a worker
+pushes the samples of all due nodes in one vectorised call and computes all their DDPC
+sequences in another, instead of paying ~100 µs of per-call overhead per node.
+
+Two more things a pool needs that a single controller does not:
+
+* **Skipped samples.** When a worker falls behind it receives several samples of a node
+  at once. All of them go into the window (the Hankel matrices need consecutive samples)
+  but only the newest is answered; the others are counted as skipped. The PID's ``dt`` is
+  then the time since the sample it last answered.
+* **Resume.** A node that falls silent for longer than ``max_gap`` samples (its edge lost
+  the network, or its bind expired and it came back) cannot continue on its window: the
+  samples on both sides of the gap are not one trajectory. A bootstrap would put it back
+  on PID for ``2N + j`` samples. Instead, if it was in DDPC, the predictor ``(Lw, Lu)`` of
+  its last full window is kept while a fresh window fills: after ``N`` new samples (a new
+  past vector ``w_p``) the node is controlled by DDPC again on the kept predictor, and once
+  the window is full it continues on the live one. ``silent_node_retention_s`` in the
+  front bounds how long a silent node's data are kept for this.
+* **Restore.** :meth:`Fleet.configure` can rebuild a node from a history of samples (the
+  front's copy after a worker crash, or after a parameter change that moves the node to
+  another batch): the window is refilled and, if it is full and the node was in DDPC, the
+  node resumes DDPC at once, without a new bootstrap or blend. Gaps in the history of up
+  to ``max_gap`` samples are interpolated linearly (the sequences sent then are gone with
+  the dead worker); a longer gap starts the window after it.
+
+The pool serves single-input single-output plants (:class:`common.config.NodeConfig`
+has one pair of input limits), so the fleet is SISO. Pure: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from cloud_pool.ddpc import BatchedDdpc, control_law
+from cloud_pool.ipc import (
+    Configure,
+    Event,
+    EventKind,
+    HistoryRow,
+    NodeParams,
+    SampleRecord,
+)
+from cloud_pool.switching import SwitchingParams, prbs
+from common.pid import Pid, PidParams
+from common.protocol import Mode
+
+#: The switching policy's constants (blend length, excitation threshold, re-check period,
+#: longest filled gap, ridge), as :class:`~cloud_pool.switching.SwitchingParams` defaults them.
+POLICY = SwitchingParams()
+
+#: Smallest batch of slots allocated at once (later nodes of the group fill it).
+MIN_BLOCK = 16
+
+_NOTHING: list[float] = []  # no committed inputs (shared: never mutated)
+
+GroupKey = tuple[int, int, float, float]  # N, j, lambda, mu
+
+
+class Answer(NamedTuple):
+    """The fleet's answer to the newest sample of one node."""
+
+    node_id: int
+    sample: SampleRecord
+    mode: Mode
+    values: tuple[float, ...]  # element i for tick k + 1 + i
+    skipped: int  # older samples of this node pushed as data but not answered
+    collected: int  # samples in the node's window
+
+
+@dataclass(slots=True)
+class _Block:
+    """One :class:`BatchedDdpc` and its free slots."""
+
+    ddpc: BatchedDdpc
+    free: list[int]
+
+
+class _Node:
+    """One node's state outside the batched arrays."""
+
+    __slots__ = (
+        "answered_k",
+        "auto",
+        "blend_done",
+        "blending",
+        "block",
+        "count",
+        "dt",
+        "frozen",
+        "key",
+        "last_k",
+        "last_u",
+        "last_y",
+        "mode",
+        "next_check",
+        "node_id",
+        "params",
+        "pid",
+        "recent",
+        "reference",
+        "sent",
+        "sent_k",
+        "slot",
+        "window",
+    )
+
+    def __init__(self, node_id: int, params: NodeParams, block: _Block, slot: int) -> None:
+        self.node_id = node_id
+        self.params = params
+        self.key = group_key(params)
+        self.block = block
+        self.slot = slot
+        self.window = params.window
+        self.dt = params.sample_period_ns / 1e9
+        self.reference = params.reference
+        self.auto = params.auto_switch
+        self.pid = Pid(
+            PidParams(
+                params.pid_kp,
+                params.pid_ki,
+                params.pid_kd,
+                params.pid_filter_n,
+                params.u_min,
+                params.u_max,
+            )
+        )
+        self.recent: deque[tuple[float, float]] = deque(maxlen=params.horizon)
+        self.restart()
+
+    def restart(self) -> None:
+        """Empty window, PID mode (the caller resets the slot and the PID's state)."""
+        self.frozen: tuple[np.ndarray, np.ndarray] | None = None  # (Lw, Lu) while resuming
+        self.recent.clear()
+        self.mode = Mode.PID
+        self.blending = False
+        self.blend_done = 0
+        self.count = 0
+        self.next_check = 0
+        self.last_k: int | None = None
+        self.last_u = 0.0
+        self.last_y = 0.0
+        self.answered_k: int | None = None
+        self.sent: tuple[float, ...] | None = None
+        self.sent_k = -1
+
+    def elapsed(self, k: int) -> float:
+        """Seconds since the sample last answered (the PID's ``dt``)."""
+        if self.answered_k is None or k <= self.answered_k:
+            return self.dt
+        return (k - self.answered_k) * self.dt
+
+    def sent_value(self, tick: int) -> float | None:
+        """What the last sequence sent said for ``tick`` (its last element past its end)."""
+        if self.sent is None:
+            return None
+        index = tick - self.sent_k - 1
+        if index < 0:
+            return None
+        return self.sent[min(index, len(self.sent) - 1)]
+
+
+def group_key(params: NodeParams) -> GroupKey:
+    """Nodes with equal keys share one batch (``BatchedDdpc`` has one shape and one cost)."""
+    return (params.horizon, params.columns, params.lam, params.increment_penalty)
+
+
+def clean_history(rows: Sequence[HistoryRow], window: int) -> list[tuple[float, float]]:
+    """The ``(u, y)`` samples to load from a front's history.
+
+    Sorted by ``k`` with duplicates removed; gaps of up to ``max_gap`` samples
+    interpolated linearly in ``u`` and ``y``; everything before a longer gap
+    dropped (it no longer describes the same trajectory); then the newest
+    ``window``. Non-finite rows are skipped like lost samples.
+    """
+    by_k: dict[int, HistoryRow] = {}
+    for row in rows:
+        if math.isfinite(row.u) and math.isfinite(row.y):
+            by_k[row.k] = row
+    out: list[tuple[float, float]] = []
+    prev: HistoryRow | None = None
+    for k in sorted(by_k):
+        row = by_k[k]
+        if prev is not None:
+            missing = k - prev.k - 1
+            if missing > POLICY.max_gap:
+                out.clear()
+            else:
+                for i in range(1, missing + 1):
+                    w = i / (missing + 1)
+                    out.append(((1 - w) * prev.u + w * row.u, (1 - w) * prev.y + w * row.y))
+        out.append((row.u, row.y))
+        prev = row
+    return out[-window:]
+
+
+class Fleet:
+    """Every node hosted by one worker process.
+
+    Notes
+    -----
+    Call order per worker cycle: commands first (:meth:`configure`,
+    :meth:`set_reference`, :meth:`set_mode`, :meth:`forget`), then
+    :meth:`step` with every sample that arrived. Each returns the
+    :class:`~cloud_pool.ipc.Event` records the front should see.
+    """
+
+    def __init__(self) -> None:
+        self._nodes: dict[int, _Node] = {}
+        self._blocks: dict[GroupKey, list[_Block]] = {}
+        #: Samples dropped for being older than the node's newest (duplicates, reordering).
+        self.stale = 0
+        #: Samples of nodes this fleet does not host.
+        self.unknown = 0
+
+    def mode(self, node_id: int) -> Mode:
+        """The mode a node's next answer will be computed in (DDPC from the switch on)."""
+        return self._nodes[node_id].mode
+
+    def collected(self, node_id: int) -> int:
+        """Samples in a node's window."""
+        return self._nodes[node_id].count
+
+    # --- commands --------------------------------------------------------------------
+
+    def configure(self, commands: Sequence[Configure]) -> list[Event]:
+        """Create or rebuild nodes, loading their histories in batched pushes."""
+        events: list[Event] = []
+        for cmd in commands:
+            self._remove(cmd.node_id)
+        wanted: dict[GroupKey, list[Configure]] = {}
+        for cmd in commands:
+            wanted.setdefault(group_key(cmd.params), []).append(cmd)
+        loads: list[tuple[_Node, list[tuple[float, float]], Configure]] = []
+        for key, cmds in wanted.items():
+            slots = self._allocate(key, cmds[0].params, len(cmds))
+            for cmd, (block, slot) in zip(cmds, slots, strict=True):
+                node = _Node(cmd.node_id, cmd.params, block, slot)
+                self._nodes[cmd.node_id] = node
+                rows = clean_history(cmd.history, node.window)
+                loads.append((node, rows, cmd))
+        self._load([(node, rows) for node, rows, _ in loads])
+        for node, rows, cmd in loads:
+            if not cmd.history:
+                continue
+            node.count = len(rows)
+            node.last_k = max(row.k for row in cmd.history)
+            node.answered_k = node.last_k
+            if rows:
+                node.last_u, node.last_y = rows[-1]
+                node.pid.track(node.last_u, node.reference, node.last_y)
+            if cmd.mode is Mode.DDPC and node.count == node.window:
+                node.mode = Mode.DDPC  # resume: the edge was in DDPC, no new blend
+            events.append(
+                Event(node.node_id, node.last_k, EventKind.RESTORED, self.mode(node.node_id),
+                      float(len(rows)))
+            )  # fmt: skip
+        return events
+
+    def set_reference(self, node_id: int, reference: float) -> list[Event]:
+        """New reference of one node."""
+        node = self._nodes.get(node_id)
+        if node is None:
+            return [self._unknown(node_id)]
+        node.reference = reference
+        return []
+
+    def set_mode(self, node_id: int, mode: Mode) -> list[Event]:
+        """By hand: PID holds PID (no automatic switch); DDPC switches when ready."""
+        node = self._nodes.get(node_id)
+        if node is None:
+            return [self._unknown(node_id)]
+        k = -1 if node.last_k is None else node.last_k
+        if mode is Mode.PID:
+            node.auto = False
+            was = node.mode
+            node.mode, node.blending = Mode.PID, False
+            if was is Mode.DDPC:
+                # The PID takes over from the input applied last (it was not tracked
+                # sample by sample while DDPC ran: that would cost every node every step).
+                node.pid.track(node.last_u, node.reference, node.last_y)
+                return [Event(node_id, max(k, 0), EventKind.SWITCHED_MANUAL, Mode.PID, 0.0)]
+            return []
+        node.auto = True
+        if node.mode is Mode.DDPC:
+            return []
+        if node.count < node.window:
+            return [
+                Event(node_id, max(k, 0), EventKind.SWITCH_REFUSED, Mode.PID, float(node.count))
+            ]
+        report = node.block.ddpc.excitation(node.slot, min_innovation=POLICY.min_innovation)
+        if not report.sufficient:
+            return [
+                Event(node_id, max(k, 0), EventKind.EXCITATION_LOW, Mode.PID, report.innovation)
+            ]
+        self._enter_ddpc(node)
+        return [Event(node_id, max(k, 0), EventKind.SWITCHED_MANUAL, Mode.DDPC, report.cond)]
+
+    def forget(self, node_id: int) -> list[Event]:
+        """Drop a node's data (kept parameters): its next sample starts a bootstrap."""
+        node = self._nodes.get(node_id)
+        if node is None:
+            return [self._unknown(node_id)]
+        u_last = node.last_u
+        self._reset(node)
+        node.pid.reset_to(u_last)
+        return []
+
+    # --- the loop --------------------------------------------------------------------
+
+    def step(self, samples: Sequence[SampleRecord]) -> tuple[list[Answer], list[Event]]:
+        """Push every sample's data; answer the newest sample of each node.
+
+        Parameters
+        ----------
+        samples
+            In arrival order; several per node when the worker fell behind.
+
+        Returns
+        -------
+        answers, events
+            One answer per node that had a fresh sample, and what happened.
+        """
+        events: list[Event] = []
+        per_node: dict[int, list[SampleRecord]] = {}
+        for rec in samples:
+            per_node.setdefault(rec.node_id, []).append(rec)
+        pushes: dict[int, tuple[_Block, list[tuple[int, list[tuple[float, float]]]]]] = {}
+        due: list[tuple[_Node, SampleRecord, int]] = []
+        for node_id, recs in per_node.items():
+            node = self._nodes.get(node_id)
+            if node is None:
+                self.unknown += len(recs)
+                events.append(self._unknown(node_id))
+                continue
+            rows, newest, used = self._admit(node, recs, events)
+            if newest is None:
+                continue
+            if node.frozen is not None:
+                node.recent.extend(rows)
+            if rows:
+                entry = pushes.setdefault(id(node.block), (node.block, []))
+                entry[1].append((node.slot, rows))
+                node.count = min(node.count + len(rows), node.window)
+            due.append((node, newest, used - 1))
+        for block, entries in pushes.values():
+            self._push(block, entries)
+        return self._answer(due, events), events
+
+    # --- internals -------------------------------------------------------------------
+
+    def _admit(
+        self, node: _Node, recs: list[SampleRecord], events: list[Event]
+    ) -> tuple[list[tuple[float, float]], SampleRecord | None, int]:
+        """The rows to push for a node's new samples (gaps filled), its newest, how many."""
+        if len(recs) > 1:
+            recs.sort(key=lambda r: r.k)
+        rows: list[tuple[float, float]] = []
+        newest: SampleRecord | None = None
+        used = 0
+        for rec in recs:
+            if node.last_k is not None and rec.k <= node.last_k:
+                self.stale += 1
+                continue
+            if not (math.isfinite(rec.u) and math.isfinite(rec.y)):
+                events.append(Event(node.node_id, rec.k, EventKind.REJECTED, node.mode, 0.0))
+                continue
+            if node.last_k is not None and rec.k > node.last_k + 1:
+                missing = rec.k - node.last_k - 1
+                if missing <= POLICY.max_gap and node.sent is not None:
+                    for i in range(1, missing + 1):
+                        tick = node.last_k + i
+                        u = node.sent_value(tick)
+                        w = i / (missing + 1)
+                        rows.append((node.last_u if u is None else u,
+                                     (1 - w) * node.last_y + w * rec.y))  # fmt: skip
+                    events.append(
+                        Event(node.node_id, rec.k, EventKind.GAP_FILLED, node.mode, float(missing))
+                    )
+                else:
+                    # Too long to describe one trajectory: collect a fresh window (the PID
+                    # takes over from the input just applied, bumplessly), keeping the last
+                    # predictor to resume DDPC on once N new samples exist.
+                    rows.clear()
+                    frozen = node.frozen if node.frozen is not None else self._predictor(node)
+                    self._reset(node)
+                    node.frozen = frozen
+                    node.pid.track(rec.u, node.reference, rec.y)
+                    kind = EventKind.GAP_RESTART if frozen is None else EventKind.GAP_RESUME
+                    events.append(Event(node.node_id, rec.k, kind, Mode.PID, float(missing)))
+            rows.append((rec.u, rec.y))
+            node.last_k, node.last_u, node.last_y = rec.k, rec.u, rec.y
+            newest = rec
+            used += 1
+        return rows, newest, used
+
+    @staticmethod
+    def _push(block: _Block, entries: list[tuple[int, list[tuple[float, float]]]]) -> None:
+        """Push rows into a block, one vectorised call per round (round r: each node's r-th)."""
+        depth = max(len(rows) for _, rows in entries)
+        if depth == 1:
+            slots = np.fromiter((slot for slot, _ in entries), dtype=np.intp, count=len(entries))
+            u = np.fromiter((rows[0][0] for _, rows in entries), dtype=np.float64)
+            y = np.fromiter((rows[0][1] for _, rows in entries), dtype=np.float64)
+            block.ddpc.push(u, y, slots)
+            return
+        for r in range(depth):
+            part = [(slot, rows[r]) for slot, rows in entries if len(rows) > r]
+            slots = np.array([slot for slot, _ in part], dtype=np.intp)
+            u = np.array([row[0] for _, row in part])
+            y = np.array([row[1] for _, row in part])
+            block.ddpc.push(u, y, slots)
+
+    def _load(self, loads: list[tuple[_Node, list[tuple[float, float]]]]) -> None:
+        by_block: dict[int, tuple[_Block, list[tuple[int, list[tuple[float, float]]]]]] = {}
+        for node, rows in loads:
+            if rows:
+                by_block.setdefault(id(node.block), (node.block, []))[1].append((node.slot, rows))
+        for block, entries in by_block.values():
+            self._push(block, entries)
+
+    def _answer(
+        self, due: list[tuple[_Node, SampleRecord, int]], events: list[Event]
+    ) -> list[Answer]:
+        answers: list[Answer] = []
+        ddpc: dict[int, tuple[_Block, list[tuple[_Node, SampleRecord, int]]]] = {}
+        for item in due:
+            node, rec, _ = item
+            if node.frozen is not None:
+                if node.count < node.window:
+                    answers.append(self._resume_answer(node, rec, item[2], events))
+                    continue
+                node.frozen = None  # a full fresh window: DDPC goes on, live
+                node.recent.clear()
+                node.mode = Mode.DDPC
+            ready = node.count == node.window and rec.k >= node.next_check
+            if node.mode is Mode.PID and node.auto and ready:
+                self._check_switch(node, rec.k, events)
+            if node.mode is Mode.PID:
+                answers.append(self._pid_answer(node, rec, item[2]))
+            else:
+                ddpc.setdefault(id(node.block), (node.block, []))[1].append(item)
+        for block, items in ddpc.values():
+            answers.extend(self._ddpc_answers(block, items, events))
+        return answers
+
+    def _check_switch(self, node: _Node, k: int, events: list[Event]) -> None:
+        report = node.block.ddpc.excitation(node.slot, min_innovation=POLICY.min_innovation)
+        if report.sufficient:
+            self._enter_ddpc(node)
+            events.append(Event(node.node_id, k, EventKind.SWITCHED_AUTO, Mode.DDPC, report.cond))
+        else:
+            node.next_check = k + POLICY.recheck_every
+            events.append(
+                Event(node.node_id, k, EventKind.EXCITATION_LOW, Mode.PID, report.innovation)
+            )
+
+    @staticmethod
+    def _enter_ddpc(node: _Node) -> None:
+        node.mode = Mode.DDPC
+        node.blending = POLICY.blend_samples > 0
+        node.blend_done = 0
+
+    def _dither(self, node: _Node, k: int) -> list[float]:
+        p = node.params
+        return [p.dither * prbs(k + 1 + i, node.node_id) for i in range(p.horizon)]
+
+    def _pid_answer(self, node: _Node, rec: SampleRecord, skipped: int) -> Answer:
+        p = node.params
+        u = node.pid.update(node.reference, rec.y, node.elapsed(rec.k))
+        if p.dither > 0.0:
+            values = tuple(min(max(u + d, p.u_min), p.u_max) for d in self._dither(node, rec.k))
+        else:
+            values = (u,) * p.horizon
+        return self._sent(node, rec, Mode.PID, values, skipped)
+
+    def _predictor(self, node: _Node) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(Lw, Lu)`` of a node in DDPC on a full window, None otherwise (or if singular)."""
+        if node.mode is not Mode.DDPC or node.count < node.window:
+            return None
+        try:
+            lw, lu = node.block.ddpc.predictor(node.slot)
+        except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError):
+            return None
+        return lw, lu
+
+    def _resume_answer(
+        self, node: _Node, rec: SampleRecord, skipped: int, events: list[Event]
+    ) -> Answer:
+        """While a fresh window fills after a long gap: PID, then DDPC on the kept predictor."""
+        p = node.params
+        assert node.frozen is not None
+        if len(node.recent) < p.horizon:
+            return self._pid_answer(node, rec, skipped)
+        lw, lu = node.frozen
+        w_p = np.array([y for _, y in node.recent] + [u for u, _ in node.recent])
+        committed = self._committed(node, rec)
+        try:
+            seq = control_law(
+                lu,
+                lw @ w_p,
+                np.full(p.horizon, node.reference),
+                lam=p.lam,
+                increment_weight=p.increment_penalty,
+                u_last=[rec.u],
+                committed=np.array(committed)[:, None] if committed else None,
+            )[:, 0]
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+            node.frozen = None
+            events.append(Event(node.node_id, rec.k, EventKind.FAILED, Mode.PID, 0.0))
+            return self._pid_answer(node, rec, skipped)
+        if node.mode is not Mode.DDPC:
+            node.mode = Mode.DDPC
+            events.append(Event(node.node_id, rec.k, EventKind.RESUMED, Mode.DDPC, 0.0))
+        values = np.clip(seq, p.u_min, p.u_max).tolist()
+        if committed:
+            values[: len(committed)] = committed
+        return self._sent(node, rec, Mode.DDPC, tuple(values), skipped)
+
+    def _sent(
+        self, node: _Node, rec: SampleRecord, mode: Mode, values: tuple[float, ...], skipped: int
+    ) -> Answer:
+        node.sent, node.sent_k, node.answered_k = values, rec.k, rec.k
+        return Answer(node.node_id, rec, mode, values, skipped, node.count)
+
+    def _committed(self, node: _Node, rec: SampleRecord) -> list[float]:
+        """Delay-aware DDPC: inputs the edge applies at k+1 .. k+d before this answer lands."""
+        if not node.params.delay_aware or rec.delay_ns < 0 or node.sent is None:
+            return []
+        d = min(rec.delay_ns // node.params.sample_period_ns, node.params.horizon - 1)
+        out: list[float] = []
+        for t in range(rec.k + 1, rec.k + 1 + d):
+            index = t - node.sent_k - 1
+            if not 0 <= index < len(node.sent):
+                break
+            out.append(node.sent[index])
+        return out
+
+    def _ddpc_answers(
+        self, block: _Block, items: list[tuple[_Node, SampleRecord, int]], events: list[Event]
+    ) -> list[Answer]:
+        committed = [
+            self._committed(node, rec) if node.params.delay_aware else _NOTHING
+            for node, rec, _ in items
+        ]
+        try:
+            seqs = self._compute(block, items, committed)
+        except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError):
+            # One bad window must not take the batch down: retry one by one and
+            # restart the bootstrap of whichever node still fails.
+            seqs = np.empty((len(items), items[0][0].params.horizon))
+            for i, item in enumerate(items):
+                try:
+                    seqs[i] = self._compute(block, [item], [committed[i]])[0]
+                except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError):
+                    node, rec, _ = item
+                    self._reset(node)
+                    node.pid.track(rec.u, node.reference, rec.y)
+                    events.append(Event(node.node_id, rec.k, EventKind.FAILED, Mode.PID, 0.0))
+                    seqs[i] = 0.0
+        lo = np.fromiter((node.params.u_min for node, _, _ in items), np.float64, len(items))
+        hi = np.fromiter((node.params.u_max for node, _, _ in items), np.float64, len(items))
+        rows: list[list[float]] = np.clip(seqs, lo[:, None], hi[:, None]).tolist()
+        answers: list[Answer] = []
+        blend_n = POLICY.blend_samples
+        for i, (node, rec, skipped) in enumerate(items):
+            if node.mode is Mode.PID:  # failed above
+                answers.append(self._pid_answer(node, rec, skipped))
+                continue
+            values = rows[i]
+            if node.blending:
+                # Both ends are inside the limits, so every blend of them is too.
+                pid_u = node.pid.update(node.reference, rec.y, node.elapsed(rec.k))
+                done = node.blend_done + 1
+                values = [
+                    w * v + (1.0 - w) * pid_u
+                    for w, v in zip(
+                        (min(1.0, (done + j) / blend_n) for j in range(len(values))),
+                        values,
+                        strict=True,
+                    )
+                ]
+                node.blend_done = done
+                node.blending = done < blend_n
+            fixed = committed[i]
+            if fixed:
+                values[: len(fixed)] = fixed
+            answers.append(self._sent(node, rec, Mode.DDPC, tuple(values), skipped))
+        return answers
+
+    @staticmethod
+    def _compute(
+        block: _Block,
+        items: list[tuple[_Node, SampleRecord, int]],
+        committed: list[list[float]],
+    ) -> np.ndarray:
+        slots = np.fromiter((node.slot for node, _, _ in items), dtype=np.intp, count=len(items))
+        r_f = np.fromiter((node.reference for node, _, _ in items), dtype=np.float64)[:, None]
+        depth = max(len(c) for c in committed)
+        if depth == 0:
+            out = block.ddpc.compute(r_f, slots)
+        else:
+            fixed = np.zeros((len(items), depth))
+            for i, c in enumerate(committed):
+                fixed[i, : len(c)] = c
+            n_fixed = np.array([len(c) for c in committed], dtype=np.intp)
+            out = block.ddpc.compute(r_f, slots, committed=fixed, n_committed=n_fixed)
+        seqs: np.ndarray = out[:, :, 0]
+        return seqs
+
+    def _reset(self, node: _Node) -> None:
+        node.block.ddpc.reset(np.array([node.slot], dtype=np.intp))
+        node.restart()
+
+    def _remove(self, node_id: int) -> None:
+        node = self._nodes.pop(node_id, None)
+        if node is not None:
+            node.block.ddpc.reset(np.array([node.slot], dtype=np.intp))
+            node.block.free.append(node.slot)
+
+    def _allocate(self, key: GroupKey, params: NodeParams, count: int) -> list[tuple[_Block, int]]:
+        blocks = self._blocks.setdefault(key, [])
+        out: list[tuple[_Block, int]] = []
+        for block in blocks:
+            while block.free and len(out) < count:
+                out.append((block, block.free.pop()))
+        missing = count - len(out)
+        if missing:
+            size = max(MIN_BLOCK, 1 << (missing - 1).bit_length())
+            ddpc = BatchedDdpc(
+                size,
+                params.horizon,
+                params.columns,
+                lam=params.lam,
+                increment_weight=params.increment_penalty,
+                ridge=POLICY.ridge,
+            )
+            block = _Block(ddpc, list(range(size - 1, -1, -1)))
+            blocks.append(block)
+            out.extend((block, block.free.pop()) for _ in range(missing))
+        return out
+
+    def _unknown(self, node_id: int) -> Event:
+        return Event(node_id, 0, EventKind.UNKNOWN_NODE, Mode.PID, 0.0)

@@ -1,0 +1,957 @@
+"""The pool's UDP front: one socket, the bind table, routing to workers, replies out.
+
+:class:`FrontCore` is the front's logic, sans-I/O (bytes and ``now_ns`` in,
+datagrams and worker batches out); :class:`Front` is the asyncio shell around it
+(uvloop when importable): one UDP socket, the worker pipes through the
+:class:`~cloud_pool.supervisor.Supervisor`, timers, telemetry and the operator API.
+
+Path of one sample::
+
+    datagram ──▶ CloudEndpoint.receive (structure, rate limit, HMAC, replay, bind)
+             ──▶ SampleReceived: history.append, Outbox[worker of node].sample
+    flush    ──▶ one batch per worker and loop iteration (credit permitting)
+    worker   ──▶ RESULT (node, k, mode, values, t_recv, t_done)
+             ──▶ Control(k, t0 echo, t1 = t_recv, t2 = now, late) sealed by the
+                 endpoint, sent from the same socket to the node's *current*
+                 mapped tuple, so the NAT's mapping passes it and a rebinding
+                 that happened meanwhile is followed.
+
+Late: a sequence is *late* when the cloud held its sample for more than one
+sample period, ``t2 - t1 > Ts``. Its first element is for tick ``k + 1``, which
+starts ``Ts`` after the edge sent sample ``k``, so even over a zero-delay network
+that element arrives after its tick: the sequence cannot be applied in full. It is
+still sent (the later elements are useful to an edge walking along it), flagged
+``late`` in the CONTROL and counted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import logging
+import math
+import socket
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, Any
+
+from cloud_pool.control_api import apply_node_params, params_view
+from cloud_pool.fleet import group_key
+from cloud_pool.ipc import (
+    Configure,
+    Event,
+    EventKind,
+    Forget,
+    IpcError,
+    NodeParams,
+    Outbox,
+    Result,
+    SampleRecord,
+    SetMode,
+    SetReference,
+    decode_to_front,
+    pack_command,
+    pack_sample,
+)
+from cloud_pool.pool import Assignment
+from cloud_pool.supervisor import History, Supervisor
+from common.bind import (
+    BindCreated,
+    BindEvicted,
+    BindExpired,
+    BindMoved,
+    BindRenewed,
+    CloudEndpoint,
+    GoodbyeReceived,
+    HelloReceived,
+    RebindRequired,
+    SampleReceived,
+    SourceLimiter,
+)
+from common.config import CloudConfig, NodeConfig
+from common.protocol import Control, Goodbye, Mode, NetTuple, RejectReason, Sample
+from telemetry.records import BindEvent, BindKind, ExchangeRecord, ModeSwitch, PoolStats
+
+if TYPE_CHECKING:
+    from telemetry.sink import TelemetrySink
+
+log = logging.getLogger(__name__)
+
+#: Socket buffer asked for on the UDP socket: 1000 nodes' bursts at 50 Hz fit easily.
+UDP_BUFFER = 4 << 20
+#: Samples per node kept for telemetry until their answer comes (older ones: skipped).
+TELEMETRY_PENDING = 64
+#: Period of the housekeeping timer (bind expiry, data retention, pool statistics).
+HOUSEKEEPING_S = 0.25
+#: Period of pool statistics records in telemetry.
+POOL_STATS_S = 1.0
+
+Datagram = tuple[bytes, NetTuple]
+
+
+class CommandError(ValueError):
+    """An operator command that cannot be carried out (the message says why)."""
+
+
+@dataclasses.dataclass(slots=True)
+class NodeStats:
+    """What the front counts per node (``dpccs-ctl status``)."""
+
+    samples: int = 0  # authenticated samples received
+    answered: int = 0  # control sequences sent
+    skipped: int = 0  # samples the worker pushed as data but did not answer
+    dropped: int = 0  # samples the front dropped: a window's worth already waiting
+    unrouted: int = 0  # samples that arrived while their worker was dead (history only)
+    late: int = 0  # sequences sent late (t2 - t1 > Ts)
+    unsent: int = 0  # answers with no live bind to send them to
+    stale: int = 0  # answers older than one already sent
+    last_k: int = -1
+    last_sample_ns: int | None = None
+    edge_delay_us: int = -1  # the edge's last measured total delay
+    edge_losses: int = 0  # the edge's cumulative ticks without a fresh sequence
+    edge_mode: Mode = Mode.HOLD
+    edge_y: float | None = None  # the edge's last measured output (status display)
+    cloud_ns: int | None = None  # last t2 - t1
+    compute_ns: int | None = None  # last worker compute share
+    collected: int = 0  # samples in the worker's DDPC window
+    switches: int = 0
+    restores: int = 0
+    gaps_filled: int = 0
+    gap_restarts: int = 0  # long gaps that restarted the bootstrap
+    gap_resumes: int = 0  # long gaps in DDPC: resumed on the kept predictor
+    failures: int = 0
+    excitation_low: int = 0
+
+
+class NodeState:
+    """One configured node as the front sees it."""
+
+    __slots__ = (
+        "answered_k",
+        "auto",
+        "config",
+        "forgotten",
+        "history",
+        "mode",
+        "node_id",
+        "params",
+        "period_ns",
+        "stats",
+        "worker",
+    )
+
+    def __init__(self, config: NodeConfig, worker: int) -> None:
+        self.node_id = config.id
+        self.config = config
+        self.worker = worker
+        self.auto = True
+        self.params = NodeParams.from_config(config)
+        self.period_ns = self.params.sample_period_ns
+        self.history = History(self.params.window)
+        self.mode = Mode.PID  # as the worker last reported it
+        self.stats = NodeStats()
+        self.answered_k = -1
+        self.forgotten = False
+
+    def reconfigure(self, config: NodeConfig) -> None:
+        self.config = config
+        self.params = NodeParams.from_config(config, auto_switch=self.auto)
+        self.period_ns = self.params.sample_period_ns
+        if self.history.size != self.params.window:
+            self.history.resize(self.params.window)
+
+    def configure_command(self) -> Configure:
+        """Rebuild this node on its worker from the front's copy of its data."""
+        params = dataclasses.replace(self.params, auto_switch=self.auto)
+        return Configure(self.node_id, params, self.mode, self.history.rows())
+
+
+class TelemetryTap:
+    """The front's exchanges as telemetry records, with all four stamps when the edge tells.
+
+    A sample's record is complete once its answer is known: the CONTROL sent
+    (``t2``), or that the worker answered a newer sample instead (``skipped``).
+    The edge's own receive time ``t3`` comes later, in a following sample
+    (``answered_k`` names the exchange its ``delay_us`` was measured on:
+    ``t3 = t0 + delay``), so answered records wait for it, a few per node at
+    most, and the uplink/downlink split can be drawn.
+
+    Parameters
+    ----------
+    sink
+        Where the records go (``submit`` never blocks).
+    """
+
+    def __init__(self, sink: TelemetrySink) -> None:
+        self._sink = sink
+        self._pending: dict[int, OrderedDict[int, tuple[Sample, int, float]]] = {}
+        self._answered: dict[int, OrderedDict[int, ExchangeRecord]] = {}
+
+    def sample(self, node_id: int, sample: Sample, t_recv_ns: int, reference: float) -> None:
+        """A sample arrived (``reference`` is the one its answer is computed for)."""
+        answered = self._answered.get(node_id)
+        if answered and sample.answered_k >= 0:
+            while answered and next(iter(answered)) <= sample.answered_k:
+                k, rec = answered.popitem(last=False)
+                if k == sample.answered_k and sample.delay_us >= 0:
+                    t3 = rec.t_edge_send_ns + sample.delay_us * 1000
+                    rec = dataclasses.replace(rec, t_edge_recv_ns=t3)
+                self._sink.submit(rec)
+        pending = self._pending.setdefault(node_id, OrderedDict())
+        pending[sample.k] = (sample, t_recv_ns, reference)
+        if len(pending) > TELEMETRY_PENDING:
+            _, (old, t_recv, r) = pending.popitem(last=False)
+            self._sink.submit(self._record(node_id, old, None, t_recv, r, None, skipped=True))
+
+    def answer(self, node_id: int, k: int, control: Control | None, compute_ns: int) -> None:
+        """The worker answered sample ``k`` (``control`` is None if nothing could be sent)."""
+        pending = self._pending.get(node_id)
+        if not pending:
+            return
+        answered = self._answered.setdefault(node_id, OrderedDict())
+        while pending and next(iter(pending)) <= k:
+            kk, (sample, t_recv, r) = pending.popitem(last=False)
+            if kk < k:
+                skipped = self._record(node_id, sample, None, t_recv, r, None, skipped=True)
+                self._sink.submit(skipped)
+                continue
+            rec = self._record(node_id, sample, control, t_recv, r, compute_ns)
+            if control is None:
+                self._sink.submit(rec)
+            else:
+                answered[kk] = rec
+                if len(answered) > TELEMETRY_PENDING:
+                    self._sink.submit(answered.popitem(last=False)[1])
+
+    def flush(self) -> None:
+        """Submit whatever still waits (shutdown)."""
+        for answered in self._answered.values():
+            for rec in answered.values():
+                self._sink.submit(rec)
+        self._answered.clear()
+        self._pending.clear()
+
+    @staticmethod
+    def _record(
+        node_id: int,
+        sample: Sample,
+        control: Control | None,
+        t_recv_ns: int,
+        reference: float,
+        compute_ns: int | None,
+        *,
+        skipped: bool = False,
+    ) -> ExchangeRecord:
+        return ExchangeRecord.from_messages(
+            node_id,
+            sample,
+            control,
+            t_ns=t_recv_ns,
+            r=reference,
+            t_cloud_recv_ns=t_recv_ns,
+            compute_ns=compute_ns,
+            skipped=skipped,
+        )
+
+
+class FrontCore:
+    """The front's state machine.
+
+    Parameters
+    ----------
+    config
+        The pool's configuration (nodes, bind table, limits).
+    workers
+        Worker processes the nodes are spread over.
+    counter_epoch
+        Downlink counter epoch (wall-clock seconds at start): it must grow across
+        restarts of the pool or the edges would drop the new counters as replays.
+    telemetry
+        Where records go, or None.
+    """
+
+    def __init__(
+        self,
+        config: CloudConfig,
+        *,
+        workers: int,
+        counter_epoch: int,
+        telemetry: TelemetrySink | None = None,
+    ) -> None:
+        self.config = config
+        b = config.bind
+        self.endpoint = CloudEndpoint(
+            {n.key_id: (n.id, n.key_file.secret) for n in config.nodes},
+            counter_epoch=counter_epoch,
+            lifetime_s=b.lifetime_s,
+            max_binds=b.max_binds,
+            limiter=SourceLimiter(rate=b.unauth_rate_per_s, burst=b.unauth_burst),
+        )
+        self.assignment = Assignment(
+            {n.id: group_key(NodeParams.from_config(n)) for n in config.nodes}, workers
+        )
+        self.nodes = {n.id: NodeState(n, self.assignment.worker_of(n.id)) for n in config.nodes}
+        # A node's waiting samples beyond its window could not even fit the window.
+        self._max_per_node = max(node.params.window for node in self.nodes.values())
+        self.outboxes = [Outbox(max_per_node=self._max_per_node) for _ in range(workers)]
+        self._dropped_before = 0  # drops counted by outboxes since replaced
+        self.alive = [False] * workers
+        self.draining = False
+        self.telemetry = telemetry
+        self.tap = None if telemetry is None else TelemetryTap(telemetry)
+        self._dirty: set[int] = set()
+        self._next_stats_ns = 0
+        self._stats_from_ns = 0
+        self._busy_ns = [0] * workers  # compute time reported by each worker since the last stats
+        #: Datagrams received and sent.
+        self.packets_in = 0
+        self.packets_out = 0
+        #: Worker records about nodes the front does not know (a worker bug).
+        self.unknown_records = 0
+        #: Answers whose CONTROL could not be sealed (non-finite values: a worker bug).
+        self.bad_answers = 0
+
+    # --- workers ---------------------------------------------------------------------
+
+    def set_credit(self, worker: int, send_buffer: int) -> None:
+        """Size a worker's outbox credit from its pipe's send buffer (a quarter of it).
+
+        A quarter leaves room for the kernel's per-write overhead, which a Unix
+        socket charges to the same buffer. Call before :meth:`worker_started`.
+        """
+        limit = max(16 * 1024, min(send_buffer // 4, 1 << 20))
+        self._dropped_before += self.outboxes[worker].dropped
+        self.outboxes[worker] = Outbox(max_bytes=limit, max_per_node=self._max_per_node)
+
+    def worker_started(self, worker: int) -> None:
+        """A (re)started worker: configure its nodes from the front's copies."""
+        self.alive[worker] = True
+        outbox = self.outboxes[worker]
+        for node_id in self.assignment.nodes_of(worker):
+            outbox.command(pack_command(self.nodes[node_id].configure_command()))
+        self._dirty.add(worker)
+
+    def worker_died(self, worker: int) -> int:
+        """A worker is gone: drop what was queued for it; returns the samples lost."""
+        self.alive[worker] = False
+        return self.outboxes[worker].reset()
+
+    @property
+    def has_pending(self) -> bool:
+        """Whether :meth:`flush` has batches to hand out."""
+        return bool(self._dirty)
+
+    def flush(self) -> list[tuple[int, bytes]]:
+        """Batches to write now, per worker (credit permitting)."""
+        out: list[tuple[int, bytes]] = []
+        for worker in self._dirty:
+            if not self.alive[worker]:
+                continue
+            outbox = self.outboxes[worker]
+            while (data := outbox.take()) is not None:
+                out.append((worker, data))
+        self._dirty.clear()
+        return out
+
+    # --- the network ---------------------------------------------------------------
+
+    def receive(self, datagram: bytes, source: NetTuple, now_ns: int) -> list[Datagram]:
+        """One datagram from ``source``; the datagrams to send in reply right away."""
+        self.packets_in += 1
+        events = self.endpoint.receive(datagram, source, now_ns / 1e9)
+        if len(events) == 1 and type(events[0]) is SampleReceived:
+            self._sample(events[0], now_ns)  # the hot path: nothing to send yet
+            return []
+        out: list[Datagram] = []
+        created: set[int] = set()
+        for ev in events:
+            t = type(ev)
+            if t is SampleReceived:
+                assert isinstance(ev, SampleReceived)
+                self._sample(ev, now_ns)
+            elif t is HelloReceived:
+                assert isinstance(ev, HelloReceived)
+                out += self._hello(ev, now_ns, ev.node_id in created)
+            elif t is RebindRequired:
+                assert isinstance(ev, RebindRequired)
+                out.append((self.endpoint.reject(ev.node_id, RejectReason.UNKNOWN_NODE), ev.source))
+            elif t is BindCreated:
+                assert isinstance(ev, BindCreated)
+                created.add(ev.node_id)
+                self._bind_event(ev.node_id, now_ns, BindKind.CREATED, ev.internal, ev.mapped)
+            elif t is BindMoved:
+                assert isinstance(ev, BindMoved)
+                info = self.endpoint.table.get(ev.node_id)
+                internal = info.internal if info is not None else ev.new
+                self._bind_event(ev.node_id, now_ns, BindKind.MOVED, internal, ev.new, ev.old)
+            elif t is BindRenewed:
+                assert isinstance(ev, BindRenewed)
+                self._bind_event(ev.node_id, now_ns, BindKind.RENEWED, ev.internal, ev.mapped)
+            elif t is BindExpired or t is BindEvicted:
+                assert isinstance(ev, BindExpired | BindEvicted)
+                self._bind_event(ev.node_id, now_ns, BindKind.EXPIRED, ev.mapped, ev.mapped)
+            elif t is GoodbyeReceived:
+                assert isinstance(ev, GoodbyeReceived)
+                log.info("node %d said goodbye (reason %d)", ev.node_id, ev.reason)
+        self.packets_out += len(out)
+        return out
+
+    def _hello(self, ev: HelloReceived, now_ns: int, created: bool) -> list[Datagram]:
+        node = self.nodes[ev.node_id]
+        if created and self.draining:
+            # Draining: bound nodes stay served, none is added.
+            self.endpoint.table.remove(ev.node_id)
+            return [(self.endpoint.reject(ev.node_id, RejectReason.DRAINING), ev.source)]
+        reply = self.endpoint.reply_bind(
+            ev.node_id,
+            now_ns / 1e9,
+            horizon=node.params.horizon,
+            columns=node.params.columns,
+            sample_period_us=node.period_ns // 1000,
+            lam=node.params.lam,
+        )
+        return [] if reply is None else [reply]
+
+    def _sample(self, ev: SampleReceived, now_ns: int) -> None:
+        node = self.nodes[ev.node_id]
+        s = ev.packet.message
+        assert type(s) is Sample
+        node.history.append(s.k, s.u, s.y)
+        node.forgotten = False
+        st = node.stats
+        st.samples += 1
+        st.last_k = s.k
+        st.last_sample_ns = now_ns
+        st.edge_delay_us = s.delay_us
+        st.edge_losses = s.losses
+        st.edge_mode = s.mode
+        st.edge_y = s.y
+        if self.tap is not None:
+            self.tap.sample(ev.node_id, s, now_ns, node.params.reference)
+        worker = node.worker
+        if not self.alive[worker]:
+            st.unrouted += 1  # the history has it; the restarted worker gets it from there
+            return
+        delay_ns = s.delay_us * 1000 if s.delay_us >= 0 else -1
+        record = SampleRecord(ev.node_id, s.k, s.t_send_ns, s.u, s.y, delay_ns, now_ns)
+        if not self.outboxes[worker].sample(ev.node_id, pack_sample(record)):
+            st.dropped += 1
+        self._dirty.add(worker)
+
+    def on_worker_batch(self, worker: int, raw: bytes, now_ns: int) -> list[Datagram]:
+        """A batch from a worker; the CONTROL datagrams to send.
+
+        Raises
+        ------
+        cloud_pool.ipc.IpcError
+            If the batch does not decode (the caller kills that worker).
+        """
+        ack, records = decode_to_front(raw)
+        self.outboxes[worker].ack(ack)
+        self._dirty.add(worker)
+        out: list[Datagram] = []
+        for rec in records:
+            node = self.nodes.get(rec.node_id)
+            if node is None:
+                self.unknown_records += 1
+                continue
+            if type(rec) is Result:
+                sent = self._answer(node, rec, now_ns)
+                if sent is not None:
+                    out.append(sent)
+            else:
+                assert isinstance(rec, Event)
+                self._event(node, rec, now_ns)
+        self.packets_out += len(out)
+        return out
+
+    def _answer(self, node: NodeState, rec: Result, now_ns: int) -> Datagram | None:
+        st = node.stats
+        node.mode = rec.mode
+        st.collected = rec.collected
+        st.skipped += rec.skipped
+        st.compute_ns = rec.compute_ns
+        if rec.k <= node.answered_k:
+            st.stale += 1  # answered already (a restarted worker's first answers)
+            return None
+        node.answered_k = rec.k
+        late = now_ns - rec.t_recv_ns > node.period_ns
+        control = Control(
+            rec.k, rec.t_edge_send_ns, rec.t_recv_ns, now_ns, rec.mode, late, rec.values
+        )
+        try:
+            sent = self.endpoint.send(node.node_id, control, now_ns / 1e9)
+        except ValueError:
+            self.bad_answers += 1
+            return None
+        self._busy_ns[node.worker] += rec.compute_ns
+        if self.tap is not None:
+            sent_control = control if sent is not None else None
+            self.tap.answer(node.node_id, rec.k, sent_control, rec.compute_ns)
+        if sent is None:
+            st.unsent += 1
+            return None
+        st.answered += 1
+        st.late += late
+        st.cloud_ns = now_ns - rec.t_recv_ns
+        return sent
+
+    def _event(self, node: NodeState, ev: Event, now_ns: int) -> None:
+        st = node.stats
+        kind = ev.kind
+        if kind in (EventKind.SWITCHED_AUTO, EventKind.SWITCHED_MANUAL):
+            st.switches += 1
+            old = node.mode
+            node.mode = ev.mode
+            log.info("node %d: %s -> %s at k=%d (%s)", node.node_id, old.name, ev.mode.name,
+                     ev.k, kind.name.lower())  # fmt: skip
+            if self.telemetry is not None:
+                reason = "2N+j samples collected" if kind is EventKind.SWITCHED_AUTO else "operator"
+                self.telemetry.submit(ModeSwitch(node.node_id, ev.k, now_ns, old, ev.mode, reason))
+        elif kind is EventKind.RESTORED:
+            st.restores += 1
+            node.mode = ev.mode
+        elif kind is EventKind.GAP_FILLED:
+            st.gaps_filled += 1
+        elif kind in (EventKind.GAP_RESTART, EventKind.GAP_RESUME):
+            st.gap_restarts += kind is EventKind.GAP_RESTART
+            st.gap_resumes += kind is EventKind.GAP_RESUME
+            node.mode = Mode.PID
+        elif kind is EventKind.RESUMED:
+            node.mode = Mode.DDPC
+        elif kind is EventKind.FAILED:
+            st.failures += 1
+            node.mode = Mode.PID
+            log.warning("node %d: DDPC numerics failed at k=%d; bootstrap restarted",
+                        node.node_id, ev.k)  # fmt: skip
+        elif kind is EventKind.EXCITATION_LOW:
+            st.excitation_low += 1
+        elif kind is EventKind.UNKNOWN_NODE:
+            self.unknown_records += 1
+
+    # --- telemetry -----------------------------------------------------------------
+
+    def _bind_event(
+        self,
+        node_id: int,
+        now_ns: int,
+        kind: BindKind,
+        internal: NetTuple,
+        mapped: NetTuple,
+        previous: NetTuple | None = None,
+    ) -> None:
+        if kind is not BindKind.RENEWED:
+            log.info("node %d: bind %s at %s", node_id, kind.value, mapped)
+        if self.telemetry is not None:
+            prev = None if previous is None else str(previous)
+            self.telemetry.submit(
+                BindEvent(node_id, now_ns, kind, str(internal), str(mapped), prev)
+            )
+
+    # --- timers --------------------------------------------------------------------
+
+    def poll(self, now_ns: int, worker_restarts: int = 0) -> None:
+        """Housekeeping: expire binds, forget data past retention, pool statistics."""
+        for ev in self.endpoint.poll(now_ns / 1e9):
+            if isinstance(ev, BindExpired):
+                self._bind_event(ev.node_id, now_ns, BindKind.EXPIRED, ev.mapped, ev.mapped)
+        retention_ns = int(self.config.pool.silent_node_retention_s * 1e9)
+        for node in self.nodes.values():
+            last = node.stats.last_sample_ns
+            if node.forgotten or last is None or now_ns - last < retention_ns:
+                continue
+            if node.node_id in self.endpoint.table:
+                continue  # still bound (keepalives): not silent
+            node.forgotten = True
+            node.history.clear()
+            node.mode = Mode.PID
+            node.answered_k = -1
+            log.info("node %d: silent for %.0f s, its DDPC data are dropped", node.node_id,
+                     (now_ns - last) / 1e9)  # fmt: skip
+            if self.alive[node.worker]:
+                self.outboxes[node.worker].command(pack_command(Forget(node.node_id)))
+                self._dirty.add(node.worker)
+        if self.telemetry is not None and now_ns >= self._next_stats_ns:
+            span = max(1, now_ns - self._stats_from_ns)
+            load = {w: round(min(1.0, busy / span), 4) for w, busy in enumerate(self._busy_ns)}
+            self._busy_ns = [0] * len(self._busy_ns)
+            self._stats_from_ns = now_ns
+            self._next_stats_ns = now_ns + int(POOL_STATS_S * 1e9)
+            self.telemetry.submit(
+                PoolStats(
+                    t_ns=now_ns,
+                    nodes_served=len(self.endpoint.table),
+                    packets_in=self.packets_in,
+                    packets_out=self.packets_out,
+                    drops={r.value: n for r, n in self.endpoint.drops.items() if n},
+                    worker_restarts=worker_restarts,
+                    worker_load=load,
+                )
+            )
+
+    def goodbyes(self, now_ns: int) -> list[Datagram]:
+        """A GOODBYE to every bound node (shutdown)."""
+        out: list[Datagram] = []
+        for node_id in self.nodes:
+            sent = self.endpoint.send(node_id, Goodbye(0), now_ns / 1e9)
+            if sent is not None:
+                out.append(sent)
+        self.packets_out += len(out)
+        return out
+
+    # --- operator ------------------------------------------------------------------
+
+    def node(self, node_id: object) -> NodeState:
+        """The node with this id.
+
+        Raises
+        ------
+        CommandError
+            Not an integer, or no such node.
+        """
+        if isinstance(node_id, bool) or not isinstance(node_id, int):
+            raise CommandError(f"node must be an integer id, got {node_id!r}")
+        node = self.nodes.get(node_id)
+        if node is None:
+            known = ", ".join(str(n) for n in sorted(self.nodes))
+            raise CommandError(f"no node {node_id}; configured nodes: {known}")
+        return node
+
+    def _command(self, node: NodeState, record: bytes) -> None:
+        if self.alive[node.worker]:
+            self.outboxes[node.worker].command(record)
+            self._dirty.add(node.worker)
+        # A dead worker's restart configures the node from the front's state anyway.
+
+    def set_reference(self, node_id: object, value: object) -> float:
+        """Change a node's reference; returns the value in use."""
+        node = self.node(node_id)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise CommandError(f"reference must be a number, got {value!r}")
+        r = float(value)
+        if not math.isfinite(r):
+            raise CommandError(f"reference must be finite, got {value!r}")
+        node.reconfigure(dataclasses.replace(node.config, reference_m=r))
+        self._command(node, pack_command(SetReference(node.node_id, r)))
+        return r
+
+    def set_mode(self, node_id: object, mode: object) -> str:
+        """``pid``: hold the node in PID; ``ddpc``: switch to DDPC as soon as it is ready."""
+        node = self.node(node_id)
+        if mode not in ("pid", "ddpc"):
+            raise CommandError(f"mode must be 'pid' or 'ddpc', got {mode!r}")
+        node.auto = mode == "ddpc"
+        node.params = dataclasses.replace(node.params, auto_switch=node.auto)
+        self._command(
+            node, pack_command(SetMode(node.node_id, Mode.DDPC if node.auto else Mode.PID))
+        )
+        return str(mode)
+
+    def set_config(self, node_id: object, config: NodeConfig) -> None:
+        """Replace a node's (validated) configuration: the worker rebuilds it from its data."""
+        node = self.node(node_id)
+        if config.id != node.node_id or config.key_id != node.config.key_id:
+            raise CommandError("a node's id and key cannot change at run time")
+        node.reconfigure(config)
+        if self.alive[node.worker]:
+            self.outboxes[node.worker].drop_samples(node.node_id)
+        self._command(node, pack_command(node.configure_command()))
+
+    def drain(self) -> int:
+        """Stop taking new binds (bound nodes stay served); returns how many are bound."""
+        self.draining = True
+        return len(self.endpoint.table)
+
+    def node_status(self, node: NodeState, now_ns: int) -> dict[str, Any]:
+        """One node's line of ``dpccs-ctl status``, JSON-ready."""
+        now = now_ns / 1e9
+        info = self.endpoint.table.get(node.node_id)
+        st = node.stats
+        p = node.params
+
+        def ms(ns: int | None) -> float | None:
+            return None if ns is None else round(ns / 1e6, 3)
+
+        return {
+            "node": node.node_id,
+            "worker": node.worker,
+            "bound": info is not None,
+            "mapped": None if info is None else str(info.mapped),
+            "internal": None if info is None else str(info.internal),
+            "bind_age_s": None if info is None else round(now - info.created, 3),
+            "bind_idle_s": None if info is None else round(now - info.renewed, 3),
+            "mode": node.mode.name,
+            "edge_mode": st.edge_mode.name,
+            "y": st.edge_y,
+            "auto_switch": node.auto,
+            "reference": p.reference,
+            "N": p.horizon,
+            "j": p.columns,
+            "lambda": p.lam,
+            "collected": st.collected,
+            "needed": p.window,
+            "samples": st.samples,
+            "answered": st.answered,
+            "skipped": st.skipped,
+            "dropped": st.dropped,
+            "unrouted": st.unrouted,
+            "late": st.late,
+            "unsent": st.unsent,
+            "last_k": st.last_k,
+            "edge_delay_ms": None if st.edge_delay_us < 0 else st.edge_delay_us / 1000,
+            "cloud_ms": ms(st.cloud_ns),
+            "compute_ms": ms(st.compute_ns),
+            "edge_losses": st.edge_losses,
+            "loss_ratio": round(st.edge_losses / max(1, st.samples), 6),
+            "last_sample_age_s": None
+            if st.last_sample_ns is None
+            else round((now_ns - st.last_sample_ns) / 1e9, 3),
+            "switches": st.switches,
+            "restores": st.restores,
+            "gaps_filled": st.gaps_filled,
+            "gap_restarts": st.gap_restarts,
+            "gap_resumes": st.gap_resumes,
+            "failures": st.failures,
+        }
+
+    def status(self, now_ns: int) -> dict[str, Any]:
+        """Pool-wide and per-node figures, JSON-ready."""
+        return {
+            "draining": self.draining,
+            "binds": len(self.endpoint.table),
+            "binds_moved": self.endpoint.table.moved,
+            "binds_expired": self.endpoint.table.expired,
+            "packets_in": self.packets_in,
+            "packets_out": self.packets_out,
+            "drops": {r.value: n for r, n in self.endpoint.drops.items()},
+            "front_dropped": self._dropped_before + sum(o.dropped for o in self.outboxes),
+            "unknown_records": self.unknown_records,
+            "bad_answers": self.bad_answers,
+            "nodes": [self.node_status(self.nodes[n], now_ns) for n in sorted(self.nodes)],
+        }
+
+
+# --- the asyncio shell ---------------------------------------------------------------------
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, front: Front) -> None:
+        self._front = front
+
+    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        self._front.on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable from an edge that went away: nothing to do.
+        self._front.icmp_errors += 1
+
+
+class Front:
+    """The running front: UDP socket, supervisor, timers, telemetry.
+
+    Parameters
+    ----------
+    config
+        The pool's configuration.
+    workers
+        Worker processes.
+    telemetry
+        Where records go, or None.
+    clock
+        Monotonic clock, integer nanoseconds (shared with the workers: system-wide).
+    wall
+        Wall clock in seconds (the downlink counter epoch).
+    """
+
+    def __init__(
+        self,
+        config: CloudConfig,
+        *,
+        workers: int,
+        telemetry: TelemetrySink | None = None,
+        clock: Callable[[], int] = time.monotonic_ns,
+        wall: Callable[[], float] = time.time,
+    ) -> None:
+        self.config = config
+        self.core = FrontCore(
+            config, workers=workers, counter_epoch=int(wall()), telemetry=telemetry
+        )
+        self._clock = clock
+        self._transport: asyncio.DatagramTransport | None = None
+        self._supervisor: Supervisor | None = None
+        self._flush_scheduled = False
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._timer: asyncio.TimerHandle | None = None
+        self.started_ns = clock()
+        self.stopped = asyncio.Event()
+        #: ICMP errors the socket reported (unreachable edges).
+        self.icmp_errors = 0
+        #: Worker batches that did not decode (that worker was killed).
+        self.bad_batches = 0
+
+    @property
+    def supervisor(self) -> Supervisor:
+        """The worker processes' supervisor (after :meth:`start`)."""
+        assert self._supervisor is not None, "Front.start() first"
+        return self._supervisor
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The UDP socket's bound address."""
+        assert self._transport is not None
+        sockname = self._transport.get_extra_info("sockname")
+        return str(sockname[0]), int(sockname[1])
+
+    async def start(self, ctx: Any) -> None:
+        """Start the workers, then open the socket (so no sample arrives unrouted)."""
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self._supervisor = Supervisor(
+            loop,
+            ctx,
+            self.core.assignment.workers,
+            on_batch=self._on_batch,
+            on_started=self._on_started,
+            on_died=self._on_died,
+            clock=lambda: self._clock() / 1e9,
+        )
+        self._supervisor.start()
+        listen = self.config.listen
+        family = socket.AF_INET6 if ":" in listen.host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, opt, UDP_BUFFER)
+            sock.bind((listen.host, listen.port))
+        except OSError:
+            sock.close()
+            self._supervisor.close()
+            raise
+        transport, _ = await loop.create_datagram_endpoint(lambda: _Udp(self), sock=sock)
+        self._transport = transport
+        self._timer = loop.call_later(HOUSEKEEPING_S, self._housekeeping)
+
+    # callbacks from the supervisor
+
+    def _on_started(self, worker: int) -> None:
+        buffer = self.supervisor.send_buffer(worker)
+        if buffer is not None:
+            self.core.set_credit(worker, buffer)
+        self.core.worker_started(worker)
+        self._schedule_flush()
+
+    def _on_died(self, worker: int, status: int | None) -> None:
+        lost = self.core.worker_died(worker)
+        log.warning("worker %d lost %d queued samples; restarting it", worker, lost)
+
+    def _on_batch(self, worker: int, raw: bytes) -> None:
+        try:
+            out = self.core.on_worker_batch(worker, raw, self._clock())
+        except IpcError as err:
+            self.bad_batches += 1
+            log.error("worker %d sent an undecodable batch (%s); killing it", worker, err)
+            self.supervisor.kill(worker)
+            return
+        self._send(out)
+        self._schedule_flush()
+
+    # the socket
+
+    def on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
+        """One datagram from the UDP socket."""
+        out = self.core.receive(data, NetTuple(addr[0], addr[1]), self._clock())
+        if out:
+            self._send(out)
+        if self.core.has_pending:
+            self._schedule_flush()
+
+    def _send(self, out: list[Datagram]) -> None:
+        transport = self._transport
+        if transport is None:
+            return
+        for data, dest in out:
+            transport.sendto(data, (dest.host, dest.port))
+
+    def _schedule_flush(self) -> None:
+        if not self._flush_scheduled and self._loop is not None:
+            self._flush_scheduled = True
+            self._loop.call_soon(self._flush)
+
+    def _flush(self) -> None:
+        self._flush_scheduled = False
+        for worker, data in self.core.flush():
+            self.supervisor.write(worker, data)
+
+    def _housekeeping(self) -> None:
+        assert self._loop is not None
+        restarts = sum(self._supervisor.restarts) if self._supervisor is not None else 0
+        self.core.poll(self._clock(), restarts)
+        self._schedule_flush()
+        self._timer = self._loop.call_later(HOUSEKEEPING_S, self._housekeeping)
+
+    # the operator
+
+    def status(self) -> dict[str, Any]:
+        """``dpccs-ctl status``: the core's figures plus the processes'."""
+        out = self.core.status(self._clock())
+        sup = self.supervisor
+        out["uptime_s"] = round((self._clock() - self.started_ns) / 1e9, 3)
+        out["listen"] = "{}:{}".format(*self.address) if self._transport is not None else None
+        out["workers"] = [
+            {
+                "index": i,
+                "pid": sup.pid(i),
+                "alive": sup.alive(i),
+                "restarts": sup.restarts[i],
+                "last_exit": sup.last_exit[i],
+                "nodes": self.core.assignment.nodes_of(i),
+            }
+            for i in range(sup.workers)
+        ]
+        out["bad_batches"] = self.bad_batches
+        out["icmp_errors"] = self.icmp_errors
+        return out
+
+    def set_reference(self, node: object, value: object) -> float:
+        """``dpccs-ctl set-reference``."""
+        return self.core.set_reference(node, value)
+
+    def set_mode(self, node: object, mode: object) -> str:
+        """``dpccs-ctl set-mode``."""
+        return self.core.set_mode(node, mode)
+
+    def set_params(self, node: object, params: Mapping[str, object]) -> dict[str, Any]:
+        """``dpccs-ctl set-params``: checked as the config file is, then the node is rebuilt."""
+        state = self.core.node(node)
+        updated = apply_node_params(state.config, params)
+        self.core.set_config(state.node_id, updated)
+        return {"node": state.node_id, "params": params_view(updated)}
+
+    def drain(self) -> int:
+        """``dpccs-ctl drain``: no new binds; returns how many nodes stay bound."""
+        return self.core.drain()
+
+    def request_stop(self) -> None:
+        """Begin a clean shutdown (SIGTERM, SIGINT, ``dpccs-ctl stop``)."""
+        self.stopped.set()
+
+    def schedule_flush(self) -> None:
+        """Write queued commands soon (after an operator command)."""
+        self._schedule_flush()
+
+    async def shutdown(self) -> None:
+        """Goodbye to every bound edge, then workers joined and the socket closed."""
+        if self._timer is not None:
+            self._timer.cancel()
+        self._send(self.core.goodbyes(self._clock()))
+        if self.core.tap is not None:
+            self.core.tap.flush()
+        # Let the transport write the goodbyes before the socket closes.
+        await asyncio.sleep(0)
+        if self._supervisor is not None:
+            self._supervisor.close()
+        if self._transport is not None:
+            self._transport.close()
