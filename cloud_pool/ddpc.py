@@ -94,14 +94,14 @@ from cloud_pool.hankel import (
     column_layout,
     hankel_from_rows,
 )
-from common.defaults import HORIZON_N, LAMBDA, WINDOW_J
-
-#: Default relative ridge: ``rho = RIDGE * trace(Z Z^T) / rows(Z)``.
-DEFAULT_RIDGE: Final = 1e-8
-#: Default period, in pushes, of recomputing the Gram matrix from the window.
-DEFAULT_REFRESH_EVERY: Final = 500
-#: Default least excitation of ``Uf`` beyond ``Wp`` (relative to ``sigma_max(Z)``) to switch.
-DEFAULT_MIN_INNOVATION: Final = 1e-3
+from common.defaults import (
+    DDPC_MIN_INNOVATION,
+    DDPC_REFRESH_EVERY,
+    DDPC_RIDGE,
+    HORIZON_N,
+    LAMBDA,
+    WINDOW_J,
+)
 
 # Recompute the Gram matrix at once when its trace falls below this fraction of its peak.
 _TRACE_DROP: Final = 1e-3
@@ -172,7 +172,7 @@ class ExcitationReport:
 def check_excitation(
     hankel: HankelMatrices,
     *,
-    min_innovation: float = DEFAULT_MIN_INNOVATION,
+    min_innovation: float = DDPC_MIN_INNOVATION,
     rtol: float | None = None,
 ) -> ExcitationReport:
     """Rank and conditioning of ``[Wp; Uf]``: may the controller switch to DDPC?
@@ -581,8 +581,8 @@ class DdpcController:
         *,
         lam: float = LAMBDA,
         increment_weight: float = 0.0,
-        ridge: float = DEFAULT_RIDGE,
-        refresh_every: int = DEFAULT_REFRESH_EVERY,
+        ridge: float = DDPC_RIDGE,
+        refresh_every: int = DDPC_REFRESH_EVERY,
         method: Literal["fast", "reference"] = "fast",
     ) -> None:
         check_dims(n_block_rows, n_columns, n_inputs, n_outputs)
@@ -749,7 +749,7 @@ class DdpcController:
         return out
 
     def excitation(
-        self, *, min_innovation: float = DEFAULT_MIN_INNOVATION, rtol: float | None = None
+        self, *, min_innovation: float = DDPC_MIN_INNOVATION, rtol: float | None = None
     ) -> ExcitationReport:
         """:func:`check_excitation` of the current window.
 
@@ -792,8 +792,8 @@ class BatchedDdpc:
         *,
         lam: float = LAMBDA,
         increment_weight: float = 0.0,
-        ridge: float = DEFAULT_RIDGE,
-        refresh_every: int = DEFAULT_REFRESH_EVERY,
+        ridge: float = DDPC_RIDGE,
+        refresh_every: int = DDPC_REFRESH_EVERY,
     ) -> None:
         if isinstance(n_plants, bool) or not isinstance(n_plants, int) or n_plants < 1:
             raise ValueError(f"n_plants must be a positive integer, got {n_plants!r}")
@@ -1053,7 +1053,7 @@ class BatchedDdpc:
         self,
         plant: int,
         *,
-        min_innovation: float = DEFAULT_MIN_INNOVATION,
+        min_innovation: float = DDPC_MIN_INNOVATION,
         rtol: float | None = None,
     ) -> ExcitationReport:
         """:func:`check_excitation` of one plant's window."""

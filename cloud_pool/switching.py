@@ -56,13 +56,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cloud_pool.ddpc import (
-    DEFAULT_MIN_INNOVATION,
-    DEFAULT_RIDGE,
     DdpcController,
     ExcitationReport,
 )
 from cloud_pool.hankel import FloatArray
-from common.defaults import HORIZON_N, LAMBDA, REFERENCE_M, SAMPLE_PERIOD_S, WINDOW_J
+from common.defaults import (
+    DDPC_MIN_INNOVATION,
+    DDPC_RIDGE,
+    HORIZON_N,
+    LAMBDA,
+    REFERENCE_M,
+    SAMPLE_PERIOD_S,
+    WINDOW_J,
+)
 from common.pid import Pid, PidParams
 from common.protocol import Mode
 
@@ -138,14 +144,14 @@ class SwitchingParams:
     n_columns: int = WINDOW_J
     lam: float = LAMBDA
     increment_weight: float = 0.0
-    ridge: float = DEFAULT_RIDGE
+    ridge: float = DDPC_RIDGE
     pid: tuple[PidParams, ...] = field(default_factory=lambda: (PidParams(),))
     sample_period: float = SAMPLE_PERIOD_S
     bootstrap_dither: float = 0.0
     ddpc_dither: float = 0.0
     dither_seed: int = 0
     blend_samples: int = 25
-    min_innovation: float = DEFAULT_MIN_INNOVATION
+    min_innovation: float = DDPC_MIN_INNOVATION
     recheck_every: int = 25
     max_gap: int = 5
     auto_switch: bool = True

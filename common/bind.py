@@ -26,6 +26,7 @@ from common.defaults import (
     BIND_TABLE_MAX,
     REPLAY_WINDOW,
     UNAUTH_BURST,
+    UNAUTH_LIMITER_SLOTS,
     UNAUTH_RATE_PER_S,
 )
 from common.protocol import (
@@ -46,12 +47,6 @@ from common.protocol import (
     seal,
 )
 from common.replay import ReplayWindow, SendCounter
-
-#: Token buckets in a :class:`SourceLimiter`. Not in ``common.defaults`` yet: with
-#: the default rate it caps authentication of unbound traffic at
-#: 1024 x 20 = 20 480 HMACs/s, whatever the number of spoofed sources.
-UNAUTH_LIMITER_SLOTS = 1024
-
 
 # --- unauthenticated-traffic limiter ---------------------------------------------
 

@@ -44,12 +44,7 @@ if TYPE_CHECKING:
 MIN_KEY_BYTES = 16
 #: Longest accepted key; HMAC hashes longer keys down anyway.
 MAX_KEY_BYTES = 64
-#: Read timeout for one reply of the servo drive (must stay below the sample period).
-SERIAL_TIMEOUT_S = 0.005
-#: How long the cloud keeps the data of a node whose bind expired (for a quick resume).
-SILENT_NODE_RETENTION_S = 3600.0
-#: The cloud pool's operator API socket.
-CONTROL_SOCKET = Path("/run/dpccs/cloud.sock")
+CONTROL_SOCKET = Path(defaults.CONTROL_SOCKET)
 
 _U32 = 0xFFFF_FFFF
 _MAX_KEY_FILE = 4096
@@ -556,7 +551,7 @@ class SerialConfig:
         ),
     )
     timeout_s: float = field(
-        default=SERIAL_TIMEOUT_S,
+        default=defaults.SERIAL_TIMEOUT_S,
         metadata=_meta(
             _Float(0.0, 1.0, lo_open=True),
             "Longest wait for the drive's reply within a tick; below sample_period_s.",
@@ -754,7 +749,7 @@ class PoolConfig:
         default=0, metadata=_meta(_Int(0, 1024), "Worker processes; 0 = one per CPU.")
     )
     silent_node_retention_s: float = field(
-        default=SILENT_NODE_RETENTION_S,
+        default=defaults.SILENT_NODE_RETENTION_S,
         metadata=_meta(
             _Float(0.0, 7 * 86400.0), "How long a node's data is kept after its bind expired."
         ),

@@ -28,6 +28,18 @@ REPLAY_WINDOW: Final = 1024
 #: Token bucket on unauthenticated traffic, per source tuple: sustained rate and burst.
 UNAUTH_RATE_PER_S: Final = 20.0
 UNAUTH_BURST: Final = 40.0
+#: Buckets of that limiter: a fixed array indexed by the source's hash, so a
+#: flood of spoofed tuples allocates nothing.
+UNAUTH_LIMITER_SLOTS: Final = 1024
+#: How long the cloud keeps the data of a node whose bind expired (quick resume).
+SILENT_NODE_RETENTION_S: Final = 3600.0
+#: The cloud pool's operator API socket (systemd's RuntimeDirectory=dpccs).
+CONTROL_SOCKET: Final = "/run/dpccs/cloud.sock"
+
+#: Read timeout for one reply of the servo drive (below the sample period).
+SERIAL_TIMEOUT_S: Final = 0.005
+#: Exchanges the clock-offset filter looks back over (1.28 s at 20 ms).
+OFFSET_FILTER_WINDOW: Final = 64
 
 #: DDPC horizon (block rows) and Hankel columns, and the input weight lambda.
 #: Tuned on the paper's ball-beam in SI units (m, rad; see docs/plant.md): with
@@ -37,6 +49,13 @@ UNAUTH_BURST: Final = 40.0
 HORIZON_N: Final = 20
 WINDOW_J: Final = 100
 LAMBDA: Final = 1e-4
+
+#: Relative ridge of the DDPC least squares: rho = RIDGE * trace(Z Z^T) / rows(Z).
+DDPC_RIDGE: Final = 1e-8
+#: Pushes between recomputing the DDPC Gram matrix from the window (bounds drift).
+DDPC_REFRESH_EVERY: Final = 500
+#: Least excitation of Uf beyond Wp (relative to sigma_max(Z)) before switching to DDPC.
+DDPC_MIN_INNOVATION: Final = 1e-3
 
 #: Bootstrap PID of the paper's experiment (parallel form).
 PID_KP: Final = 9.0

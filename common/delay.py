@@ -44,10 +44,8 @@ import enum
 from collections import deque
 from dataclasses import dataclass
 
+from common.defaults import OFFSET_FILTER_WINDOW
 from common.protocol import Control
-
-#: Exchanges the offset filter looks back over (1.28 s at the default 20 ms period).
-OFFSET_FILTER_WINDOW = 64
 
 
 class StampProblem(enum.Enum):

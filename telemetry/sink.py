@@ -55,7 +55,7 @@ import rerun.blueprint as rrb
 from rerun.chunk import Chunk
 
 from common import defaults
-from common.delay import OFFSET_FILTER_WINDOW
+from common.defaults import OFFSET_FILTER_WINDOW
 from common.protocol import Mode, Source
 from telemetry import layout
 from telemetry.metrics import OffsetFilter, delay_units

@@ -8,7 +8,6 @@ from collections import Counter
 import pytest
 
 from common.bind import (
-    UNAUTH_LIMITER_SLOTS,
     BindCreated,
     BindEvicted,
     BindExpired,
@@ -26,7 +25,7 @@ from common.bind import (
     SourceLimiter,
     TokenBucket,
 )
-from common.defaults import BIND_LIFETIME_S, UNAUTH_BURST, UNAUTH_RATE_PER_S
+from common.defaults import BIND_LIFETIME_S, UNAUTH_BURST, UNAUTH_LIMITER_SLOTS, UNAUTH_RATE_PER_S
 from common.protocol import (
     BindReply,
     Control,

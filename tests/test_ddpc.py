@@ -7,13 +7,13 @@ import pytest
 from scipy.optimize import minimize
 
 from cloud_pool.ddpc import (
-    DEFAULT_RIDGE,
     DdpcController,
     check_excitation,
     control_law,
     reference_predictor,
 )
 from cloud_pool.lti import DiscreteLti, closed_loop_data, random_stable_lti
+from common.defaults import DDPC_RIDGE
 
 
 def open_loop_window(
@@ -209,7 +209,7 @@ def test_fast_path_matches_reference_over_10000_steps(n: int, j: int, stride: in
         step = k - (2 * n + j - 2)
         if step % stride and step != steps:
             continue
-        lw, lu = reference_predictor(ctrl.window.hankel(), DEFAULT_RIDGE)
+        lw, lu = reference_predictor(ctrl.window.hankel(), DDPC_RIDGE)
         b = lw @ ctrl.window.past()
         u_ref = control_law(lu, b, r_f.ravel(), lam=0.1)
         lu_fast, b_fast = ctrl.prediction_terms()
@@ -223,7 +223,7 @@ def test_fast_path_matches_reference_over_10000_steps(n: int, j: int, stride: in
     assert worst_lu < 1e-6, worst_lu
     assert worst_b < 1e-6, worst_b
     lw_fast, lu_fast_full = ctrl.predictor()
-    lw, lu = reference_predictor(ctrl.window.hankel(), DEFAULT_RIDGE)
+    lw, lu = reference_predictor(ctrl.window.hankel(), DDPC_RIDGE)
     np.testing.assert_allclose(lw_fast, lw, rtol=0, atol=1e-6 * np.abs(lw).max())
     np.testing.assert_allclose(lu_fast_full, lu, rtol=0, atol=1e-6 * np.abs(lu).max())
 
@@ -237,7 +237,7 @@ def test_decayed_transient_triggers_refresh_and_keeps_accuracy() -> None:
     for k in range(400):
         ctrl.push(u[k] * scale[k], y[k] * scale[k])
     assert ctrl.n_refreshes >= 1
-    _, lu = reference_predictor(ctrl.window.hankel(), DEFAULT_RIDGE)
+    _, lu = reference_predictor(ctrl.window.hankel(), DDPC_RIDGE)
     lu_fast, _ = ctrl.prediction_terms()
     assert np.linalg.norm(lu_fast - lu) / np.linalg.norm(lu) < 1e-9
 
@@ -245,7 +245,7 @@ def test_decayed_transient_triggers_refresh_and_keeps_accuracy() -> None:
 def test_reference_method_equals_oracle_and_fast_path() -> None:
     n, j = 8, 60
     _, u, y = loop_data(9, 2 * n + j + 20)
-    ref = DdpcController(n, j, method="reference", ridge=DEFAULT_RIDGE)
+    ref = DdpcController(n, j, method="reference", ridge=DDPC_RIDGE)
     fast = DdpcController(n, j)
     for k in range(u.shape[0]):
         ref.push(u[k], y[k])
