@@ -366,6 +366,8 @@ class FrontCore:
             return []
         out: list[Datagram] = []
         created: set[int] = set()
+        moved: set[int] = set()
+        hellos: set[int] = set()
         for ev in events:
             t = type(ev)
             if t is SampleReceived:
@@ -373,6 +375,7 @@ class FrontCore:
                 self._sample(ev, now_ns)
             elif t is HelloReceived:
                 assert isinstance(ev, HelloReceived)
+                hellos.add(ev.node_id)
                 out += self._hello(ev, now_ns, ev.node_id in created)
             elif t is RebindRequired:
                 assert isinstance(ev, RebindRequired)
@@ -386,6 +389,7 @@ class FrontCore:
                 info = self.endpoint.table.get(ev.node_id)
                 internal = info.internal if info is not None else ev.new
                 self._bind_event(ev.node_id, now_ns, BindKind.MOVED, internal, ev.new, ev.old)
+                moved.add(ev.node_id)
             elif t is BindRenewed:
                 assert isinstance(ev, BindRenewed)
                 self._bind_event(ev.node_id, now_ns, BindKind.RENEWED, ev.internal, ev.mapped)
@@ -395,24 +399,33 @@ class FrontCore:
             elif t is GoodbyeReceived:
                 assert isinstance(ev, GoodbyeReceived)
                 log.info("node %d said goodbye (reason %d)", ev.node_id, ev.reason)
+        # Tell a node whose NAT mapping moved what we see now (as STUN does), so
+        # its mapped tuple is right before its next HELLO, up to 60 s later.
+        for node_id in moved - hellos:
+            reply = self._bind_reply(node_id, now_ns)
+            if reply is not None:
+                out.append(reply)
         self.packets_out += len(out)
         return out
 
     def _hello(self, ev: HelloReceived, now_ns: int, created: bool) -> list[Datagram]:
-        node = self.nodes[ev.node_id]
         if created and self.draining:
             # Draining: bound nodes stay served, none is added.
             self.endpoint.table.remove(ev.node_id)
             return [(self.endpoint.reject(ev.node_id, RejectReason.DRAINING), ev.source)]
-        reply = self.endpoint.reply_bind(
-            ev.node_id,
+        reply = self._bind_reply(ev.node_id, now_ns)
+        return [] if reply is None else [reply]
+
+    def _bind_reply(self, node_id: int, now_ns: int) -> Datagram | None:
+        node = self.nodes[node_id]
+        return self.endpoint.reply_bind(
+            node_id,
             now_ns / 1e9,
             horizon=node.params.horizon,
             columns=node.params.columns,
             sample_period_us=node.period_ns // 1000,
             lam=node.params.lam,
         )
-        return [] if reply is None else [reply]
 
     def _sample(self, ev: SampleReceived, now_ns: int) -> None:
         node = self.nodes[ev.node_id]

@@ -205,6 +205,9 @@ def test_nat_rebinding_moves_the_tuple_not_the_controller(tmp_path: Path) -> Non
     rig.cycle()
     controls = [e.control for e in rig.received[1] if isinstance(e, ControlReceived)]
     assert [c.k for c in controls] == [0, 1]  # the answer found the new tuple
+    # The edge is told its new mapping at once, not at its next HELLO.
+    binds = [e for e in rig.received[1] if isinstance(e, Bound)]
+    assert binds[-1].mapped == NetTuple("10.0.0.7", 50123)
     assert rig.front.nodes[1].worker == worker
     assert rig.front.status(rig.now)["binds_moved"] == 1
     assert rig.workers[worker].fleet.collected(1) == 2  # same data
