@@ -8,7 +8,9 @@
 Start-up problems (a configuration error, a port or control socket in use) are
 refused with one line naming the file, key and reason, and exit status 2.
 SIGTERM or SIGINT (or ``dpccs-ctl stop``) shuts down cleanly: a GOODBYE to every
-bound edge, telemetry flushed, workers joined, exit status 0.
+bound edge, telemetry flushed, workers joined, exit status 0. With telemetry, the
+last line on stderr is ``dpccs-cloud: telemetry summary {...}``: the sink's final
+counters as JSON (:class:`telemetry.sink.SinkStats`, drops per output included).
 
 Once serving, one line goes to stderr:
 ``dpccs-cloud: serving <n> nodes on <host>:<port> with <w> workers; control socket <path>``.
@@ -18,6 +20,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
+import json
 import logging
 import os
 import signal
@@ -150,7 +154,9 @@ async def _serve(config: CloudConfig, args: argparse.Namespace, workers: int) ->
     await front.shutdown()
     await control.close()
     if sink is not None:
-        sink.close()
+        # One line an operator (or a test) can read the telemetry losses from.
+        stats = dataclasses.asdict(sink.close())
+        print(f"dpccs-cloud: telemetry summary {json.dumps(stats)}", file=sys.stderr, flush=True)
     return EXIT_OK
 
 

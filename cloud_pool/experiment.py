@@ -89,6 +89,9 @@ STEP_AT = 0.4
 SWITCH_WINDOW_S = 5.0
 #: ... and is over once |y - r| stays below this (2 % of the paper's 0.2 m).
 SWITCH_BAND_M = 0.004
+#: A step "starts the wrong way" when the ball first moves further than this away
+#: from the new reference.
+WRONG_WAY_M = 0.005
 #: Two means differ when they are further apart than this many combined spreads.
 DISTINCT_SPREADS = 1.0
 
@@ -614,11 +617,14 @@ def _verdict_lines(collected: Collected, profiles: Sequence[str], seeds: int) ->
             lines.append(
                 "- **When a step starts the wrong way.** A step taken at the switch "
                 "(`switch-step`), while the window still holds the dithered bootstrap data, "
-                f"started the wrong way by {cell(spread(at_switch), 1e3, 1)} mm (largest "
-                f"{max(at_switch) * 1e3:.0f} mm); the same step after seconds at rest "
-                f"(the other DDPC conditions) by {cell(spread(rest), 1e3, 1)} mm (largest "
-                f"{max(rest) * 1e3:.0f} mm): {reading}. Both leave out `outage`, whose "
-                "blackout falls inside the step's window."
+                f"started the wrong way by more than {WRONG_WAY_M * 1e3:g} mm in "
+                f"{sum(w > WRONG_WAY_M for w in at_switch)} of {len(at_switch)} runs (mean "
+                f"{cell(spread(at_switch), 1e3, 1)} mm, largest {max(at_switch) * 1e3:.0f} mm); "
+                "the same step after seconds at rest (the other DDPC conditions) in "
+                f"{sum(w > WRONG_WAY_M for w in rest)} of {len(rest)} (mean "
+                f"{cell(spread(rest), 1e3, 1)} mm, largest {max(rest) * 1e3:.0f} mm). By the "
+                f"mean ± sd rule: {reading}. Both leave out `outage`, whose blackout falls "
+                "inside the step's window."
             )
     if seeds == 1:
         lines.append(

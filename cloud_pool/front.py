@@ -178,6 +178,11 @@ class TelemetryTap:
     ``t3 = t0 + delay``), so answered records wait for it, a few per node at
     most, and the uplink/downlink split can be drawn.
 
+    A node's records are submitted in ``k`` order: complete records queue behind
+    any that still wait for their ``t3``. The sink logs mode, source and losses
+    where they change from one record to the next, so a record submitted after
+    a newer one (in a later batch) would draw those lanes wrong.
+
     Parameters
     ----------
     sink
@@ -187,6 +192,8 @@ class TelemetryTap:
     def __init__(self, sink: TelemetrySink) -> None:
         self._sink = sink
         self._pending: dict[int, OrderedDict[int, tuple[Sample, int, float]]] = {}
+        # Per node, records in k order not submitted yet: answered ones waiting for
+        # their t3, and complete ones queued behind those.
         self._answered: dict[int, OrderedDict[int, ExchangeRecord]] = {}
 
     def sample(self, node_id: int, sample: Sample, t_recv_ns: int, reference: float) -> None:
@@ -195,7 +202,8 @@ class TelemetryTap:
         if answered and sample.answered_k >= 0:
             while answered and next(iter(answered)) <= sample.answered_k:
                 k, rec = answered.popitem(last=False)
-                if k == sample.answered_k and sample.delay_us >= 0:
+                sent = rec.t_cloud_send_ns is not None
+                if k == sample.answered_k and sample.delay_us >= 0 and sent:
                     t3 = rec.t_edge_send_ns + sample.delay_us * 1000
                     rec = dataclasses.replace(rec, t_edge_recv_ns=t3)
                 self._sink.submit(rec)
@@ -203,33 +211,47 @@ class TelemetryTap:
         pending[sample.k] = (sample, t_recv_ns, reference)
         if len(pending) > TELEMETRY_PENDING:
             _, (old, t_recv, r) = pending.popitem(last=False)
-            self._sink.submit(self._record(node_id, old, None, t_recv, r, None, skipped=True))
+            self._emit(node_id, self._record(node_id, old, None, t_recv, r, None, skipped=True))
 
     def answer(self, node_id: int, k: int, control: Control | None, compute_ns: int) -> None:
         """The worker answered sample ``k`` (``control`` is None if nothing could be sent)."""
         pending = self._pending.get(node_id)
         if not pending:
             return
-        answered = self._answered.setdefault(node_id, OrderedDict())
         while pending and next(iter(pending)) <= k:
             kk, (sample, t_recv, r) = pending.popitem(last=False)
             if kk < k:
                 skipped = self._record(node_id, sample, None, t_recv, r, None, skipped=True)
-                self._sink.submit(skipped)
+                self._emit(node_id, skipped)
                 continue
             rec = self._record(node_id, sample, control, t_recv, r, compute_ns)
             if control is None:
-                self._sink.submit(rec)
+                self._emit(node_id, rec)
             else:
-                answered[kk] = rec
-                if len(answered) > TELEMETRY_PENDING:
-                    self._sink.submit(answered.popitem(last=False)[1])
+                self._wait(node_id, rec)
+
+    def _emit(self, node_id: int, rec: ExchangeRecord) -> None:
+        """Submit a complete record now, or behind the node's records still waiting."""
+        if self._answered.get(node_id):
+            self._wait(node_id, rec)
+        else:
+            self._sink.submit(rec)
+
+    def _wait(self, node_id: int, rec: ExchangeRecord) -> None:
+        answered = self._answered.setdefault(node_id, OrderedDict())
+        answered[rec.k] = rec
+        if len(answered) > TELEMETRY_PENDING:
+            self._sink.submit(answered.popitem(last=False)[1])
 
     def flush(self) -> None:
-        """Submit whatever still waits (shutdown)."""
-        for answered in self._answered.values():
-            for rec in answered.values():
+        """Submit whatever still waits (shutdown), unanswered samples included."""
+        for node_id in dict.fromkeys([*self._answered, *self._pending]):
+            for rec in self._answered.get(node_id, {}).values():
                 self._sink.submit(rec)
+            # Samples whose answer had not come yet (newer than any answered one):
+            # recorded without an answer rather than lost.
+            for sample, t_recv, r in self._pending.get(node_id, {}).values():
+                self._sink.submit(self._record(node_id, sample, None, t_recv, r, None))
         self._answered.clear()
         self._pending.clear()
 
@@ -742,6 +764,10 @@ class FrontCore:
             "front_dropped": self._dropped_before + sum(o.dropped for o in self.outboxes),
             "unknown_records": self.unknown_records,
             "bad_answers": self.bad_answers,
+            # The sink's own counters: records dropped on the way to each output.
+            "telemetry": None
+            if self.telemetry is None
+            else dataclasses.asdict(self.telemetry.stats()),
             "nodes": [self.node_status(self.nodes[n], now_ns) for n in sorted(self.nodes)],
         }
 

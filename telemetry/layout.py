@@ -181,7 +181,7 @@ def _node_tab(node_id: int) -> rrb.Container:
     )
 
 
-def _pool_tab() -> rrb.Container:
+def _pool_tab(node_ids: list[int]) -> rrb.Container:
     return rrb.Vertical(
         rrb.Horizontal(
             rrb.TimeSeriesView(name="nodes served", origin=POOL_NODES_SERVED),
@@ -197,8 +197,13 @@ def _pool_tab() -> rrb.Container:
             rrb.TimeSeriesView(name="worker load", origin=f"{POOL}/worker_load"),
             rrb.TimeSeriesView(name="telemetry counters", origin=f"{POOL}/telemetry"),
         ),
+        # Each node's path by name: a query expression's only wildcard is a trailing
+        # "/**" (a "/nodes/*/delay" matches nothing), and "/nodes/**" would add the
+        # other per-node entities.
         rrb.TimeSeriesView(
-            name="delays, all nodes (ms)", origin=NODES, contents=f"{NODES}/*/{DELAY}"
+            name="delays, all nodes (ms)",
+            origin=NODES,
+            contents=[node_path(n, DELAY) for n in node_ids],
         ),
         name="pool",
     )
@@ -218,7 +223,8 @@ def default_blueprint(node_ids: Iterable[int]) -> rrb.Blueprint:
         Tabs ``pool``, ``node <id>`` …; the time panel follows the newest data
         on the ``time`` timeline.
     """
-    tabs = [_pool_tab(), *(_node_tab(n) for n in node_ids)]
+    ids = list(node_ids)
+    tabs = [_pool_tab(ids), *(_node_tab(n) for n in ids)]
     return rrb.Blueprint(
         rrb.Tabs(*tabs), rrb.TimePanel(timeline=TIMELINE_TIME, play_state="following")
     )

@@ -86,6 +86,15 @@ ADAPTIVE_INTERVAL_S = (0.5, 2.0)
 ADAPTIVE_S_PER_NODE = 0.02
 #: Batches an output may hold while its stream is blocked.
 OUTPUT_BACKLOG = 64
+#: After each batch, how long a gRPC client output waits for Rerun to confirm that
+#: everything so far reached the viewer. Rerun itself never says it lost data: to
+#: an endpoint that is down it buffers, and drops that buffer on disconnect.
+DELIVERY_CHECK_S = 0.2
+#: The same check once more before disconnecting (what fails it is counted dropped).
+FINAL_DELIVERY_CHECK_S = 1.0
+#: After a failed check the next waits this long, doubling up to the maximum: each
+#: timed-out flush stays queued inside Rerun and logs an error when it gives up.
+DELIVERY_BACKOFF_S = (1.0, 60.0)
 #: ``delay/offset`` gets a row when the estimate moved this much since its last row.
 OFFSET_DEADBAND_NS = 100_000
 
@@ -242,11 +251,25 @@ def _check_port_free(host: str, port: int) -> None:
 
 @dataclass(frozen=True, slots=True)
 class OutputStats:
-    """Counters of one output (one Rerun stream)."""
+    """Counters of one output (one Rerun stream).
+
+    Attributes
+    ----------
+    batches_sent
+        Batches handed to Rerun.
+    batches_dropped, records_dropped
+        Lost on the way: pushed out of the output's full backlog while its stream
+        was blocked, or (gRPC client) handed to Rerun but still undelivered when
+        the sink closed, which Rerun then discards.
+    records_pending
+        gRPC client only: records handed to Rerun whose delivery the viewer has not
+        confirmed yet (all of them while the endpoint is down); 0 once it does.
+    """
 
     batches_sent: int
     batches_dropped: int
     records_dropped: int
+    records_pending: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -288,6 +311,8 @@ class _Output:
 
     The stream is created in the thread; :meth:`put` never blocks: when the
     thread is stuck in Rerun, the oldest queued batch is dropped and counted.
+    A gRPC client output also asks Rerun after each batch whether everything
+    reached the viewer, and counts what never did as dropped when it closes.
     """
 
     def __init__(
@@ -312,6 +337,12 @@ class _Output:
         self.batches_sent = 0
         self.batches_dropped = 0
         self.records_dropped = 0
+        # Handed to Rerun but not confirmed delivered (gRPC client only).
+        self._checks_delivery = name == "connect"
+        self.batches_pending = 0
+        self.records_pending = 0
+        self._next_check = 0.0  # time.monotonic() of the next delivery check
+        self._backoff = DELIVERY_BACKOFF_S[0]
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{name}", daemon=True)
         self._thread.start()
 
@@ -326,7 +357,9 @@ class _Output:
 
     def stats(self) -> OutputStats:
         with self._cond:
-            return OutputStats(self.batches_sent, self.batches_dropped, self.records_dropped)
+            return OutputStats(
+                self.batches_sent, self.batches_dropped, self.records_dropped, self.records_pending
+            )
 
     def _run(self) -> None:
         try:
@@ -345,21 +378,60 @@ class _Output:
                     self._cond.wait()
                 if not self._queue:
                     break
-                item, _ = self._queue.popleft()
+                item, records = self._queue.popleft()
+                stopping = self._stopping
             if isinstance(item, rrb.Blueprint):
                 stream.send_blueprint(item, make_active=True, make_default=True)
             else:
                 rr.send_chunks(item, recording=stream)
+            # While closing, the final check decides for the whole rest at once.
+            delivered = None
+            if self._checks_delivery and not stopping and time.monotonic() >= self._next_check:
+                delivered = self._delivered(stream, DELIVERY_CHECK_S)
+                if delivered:
+                    self._backoff = DELIVERY_BACKOFF_S[0]
+                else:
+                    self._next_check = time.monotonic() + self._backoff
+                    self._backoff = min(2 * self._backoff, DELIVERY_BACKOFF_S[1])
             with self._cond:
                 self.batches_sent += 1
+                self._account(delivered, records)
         self._finish(stream)
+
+    @staticmethod
+    def _delivered(stream: rr.RecordingStream, timeout_s: float) -> bool:
+        """Whether Rerun delivered everything sent so far within ``timeout_s``."""
+        try:
+            stream.flush(timeout_sec=timeout_s)
+        except Exception:  # Rerun raises a bare RuntimeError on timeout
+            return False
+        return True
+
+    def _account(self, delivered: bool | None, records: int) -> None:
+        """Book one batch as pending, or everything as delivered (call with ``_cond`` held)."""
+        if not self._checks_delivery:
+            return
+        if delivered:
+            self.batches_pending = self.records_pending = 0
+        else:
+            self.batches_pending += 1
+            self.records_pending += records
 
     def _finish(self, stream: rr.RecordingStream) -> None:
         if self.name == "file":
             stream.flush()
+        delivered = (
+            self._delivered(stream, FINAL_DELIVERY_CHECK_S) if self._checks_delivery else True
+        )
         # For gRPC, disconnect() is the bounded way out: it waits at most ~5 s for
-        # an endpoint that is down, whereas flush() can wait forever.
+        # an endpoint that is down, whereas flush() can wait forever. What Rerun
+        # still holds then is discarded: count it as dropped.
         stream.disconnect()
+        with self._cond:
+            if not delivered:
+                self.batches_dropped += self.batches_pending
+                self.records_dropped += self.records_pending
+            self.batches_pending = self.records_pending = 0
 
     def close(self, timeout_s: float) -> bool:
         """Let the thread send what is queued, close the stream; ``True`` if it finished."""

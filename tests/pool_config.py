@@ -1,10 +1,26 @@
-"""Write cloud pool configurations (with their key files) for the pool's tests."""
+"""Write cloud pool configurations (with their key files) and run pools for the pool's tests."""
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import os
+import signal
 import socket
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
+
+from cloud_pool import ctl
+from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec
+from common.config import CloudConfig, load_cloud_config
+from common.plant import BallBeamParams
+from common.protocol import Mode, NetTuple, Source
+
+BIN = Path(sys.executable).parent
 
 
 def free_udp_port() -> int:
@@ -72,3 +88,120 @@ def write_config(
     path = directory / "cloud.toml"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+# --- a running pool ---------------------------------------------------------------------------
+
+#: The plant the pool tests' fake edges simulate (a 5 ms RK4 step: cheap, still accurate).
+PLANT = BallBeamParams(substep=0.005)
+
+
+@dataclasses.dataclass
+class Pool:
+    """A ``dpccs-cloud serve`` process and how to reach it."""
+
+    config: CloudConfig
+    config_path: Path
+    socket: Path
+    cloud: NetTuple
+    process: subprocess.Popen[str]
+    #: Everything the pool wrote to stderr so far (a thread drains the pipe: a full
+    #: pipe would block the pool's logging, and with it the pool).
+    log: list[str]
+    _drain: threading.Thread
+
+    def status(self) -> dict[str, Any]:
+        """``dpccs-ctl status`` as JSON."""
+        answer = ctl.request(self.socket, {"cmd": "status"})
+        assert answer["ok"], answer
+        result = answer["result"]
+        assert isinstance(result, dict)
+        return result
+
+    def node(self, node_id: int) -> dict[str, Any]:
+        """One node's line of the status."""
+        (line,) = [n for n in self.status()["nodes"] if n["node"] == node_id]
+        assert isinstance(line, dict)
+        return line
+
+    def workers_alive(self) -> bool:
+        """Whether every worker process is up (samples sent before are not answered)."""
+        return all(w["alive"] for w in self.status()["workers"])
+
+    def fleet(self, ids: list[int]) -> FakeEdgeFleet:
+        """Fake edges for these configured nodes (plant seeded by node id)."""
+        by_id = {n.id: n for n in self.config.nodes}
+        specs = [
+            FakeNodeSpec.from_config(by_id[i], dataclasses.replace(PLANT, seed=i)) for i in ids
+        ]
+        return FakeEdgeFleet(specs, self.cloud)
+
+    def stop(self, timeout: float = 30.0) -> str:
+        """SIGTERM, wait for a clean exit (status 0, no traceback); what it wrote after start."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        status = self.process.wait(timeout=timeout)
+        self._drain.join(timeout)
+        rest = "".join(self.log)
+        assert status == 0, rest
+        assert "Traceback" not in rest, rest
+        return rest
+
+
+@contextlib.contextmanager
+def serve_pool(config_path: Path, *args: str) -> Iterator[Pool]:
+    """Run ``dpccs-cloud serve --config config_path *args`` until the block ends.
+
+    Returns once the pool says it serves (no guessing with sleeps); stops it with
+    SIGTERM at the end unless the block did (:meth:`Pool.stop`).
+    """
+    config = load_cloud_config(config_path)
+    proc = subprocess.Popen(
+        [str(BIN / "dpccs-cloud"), "serve", "--config", str(config_path), *args],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stderr is not None
+    started: list[str] = []
+    for line in proc.stderr:
+        started.append(line)
+        if "serving" in line:
+            break
+    else:
+        proc.wait(timeout=30)
+        raise AssertionError("pool did not start:\n" + "".join(started))
+    log: list[str] = []
+    drain = threading.Thread(target=lambda: log.extend(proc.stderr or ()), daemon=True)
+    drain.start()
+    pool = Pool(
+        config,
+        config_path,
+        config.pool.control_socket,
+        NetTuple("127.0.0.1", config.listen.port),
+        proc,
+        log,
+        drain,
+    )
+    try:
+        yield pool
+    except BaseException:
+        # The block's own failure is the one to report: just end the pool.
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=30)
+        raise
+    if proc.poll() is None:
+        pool.stop()
+
+
+def in_ddpc(fleet: FakeEdgeFleet, ids: list[int], fresh: int) -> bool:
+    """Each node's last ``fresh`` ticks applied fresh DDPC sequences."""
+    for i in ids:
+        rec = fleet.nodes[i].record
+        n = len(rec.k)
+        if n < fresh:
+            return False
+        for j in range(n - fresh, n):
+            if rec.source[j] != Source.FRESH or rec.mode[j] != Mode.DDPC:
+                return False
+    return True

@@ -139,7 +139,8 @@ def test_fake_edge_command_reports_json(running: tuple[Path, subprocess.Popen[st
     assert [n["node_id"] for n in nodes] == [1, 2]
     for n in nodes:
         assert n["ticks"] >= 50 and n["controls"] >= 0.8 * n["ticks"] - 10
-        assert n["rebinds"] == 1 and len(n["mapped"]) == 1  # the pool saw one tuple per bind
+        # One rebinding, and the pool told the edge its new mapped tuple at once.
+        assert n["rebinds"] == 1 and len(n["mapped"]) == 2
         assert n["mode_ticks"].get("PID", 0) > 0
 
 

@@ -13,105 +13,39 @@ Loop under test: ball-beam at 50 Hz, N = 20, j = 100 (2N + j - 1 = 139 samples =
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import json
 import os
 import random
 import signal
 import socket
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from pool_config import write_config
+from pool_config import BIN, Pool, in_ddpc, serve_pool, write_config
 
-from cloud_pool import ctl
-from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec, NodeRecord, quantile
-from common.config import CloudConfig, load_cloud_config
-from common.plant import BallBeamParams
+from cloud_pool.fake_edge import FakeEdgeFleet, NodeRecord, quantile
 from common.protocol import Direction, Mode, NetTuple, Source, seal
 from common.protocol import Sample as SampleMsg
 
-BIN = Path(sys.executable).parent
 LIFETIME_S = 3.0
 HORIZON = 20
-PLANT = BallBeamParams(substep=0.005)
 REFERENCES = {n: round(0.15 + 0.005 * n, 4) for n in range(2, 22)}  # the twenty
 NODES = list(range(1, 41))
-
-
-@dataclasses.dataclass
-class Pool:
-    config: CloudConfig
-    config_path: Path
-    socket: Path
-    cloud: NetTuple
-    process: subprocess.Popen[str]
-
-    def status(self) -> dict[str, Any]:
-        answer = ctl.request(self.socket, {"cmd": "status"})
-        assert answer["ok"], answer
-        result = answer["result"]
-        assert isinstance(result, dict)
-        return result
-
-    def node(self, node_id: int) -> dict[str, Any]:
-        (line,) = [n for n in self.status()["nodes"] if n["node"] == node_id]
-        assert isinstance(line, dict)
-        return line
-
-    def fleet(self, ids: list[int]) -> FakeEdgeFleet:
-        by_id = {n.id: n for n in self.config.nodes}
-        specs = [
-            FakeNodeSpec.from_config(by_id[i], dataclasses.replace(PLANT, seed=i)) for i in ids
-        ]
-        return FakeEdgeFleet(specs, self.cloud)
 
 
 @pytest.fixture(scope="module")
 def pool(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pool]:
     tmp = tmp_path_factory.mktemp("pool")
     path = write_config(tmp, NODES, lifetime_s=LIFETIME_S, horizon=HORIZON, references=REFERENCES)
-    config = load_cloud_config(path)
-    proc = subprocess.Popen(
-        [str(BIN / "dpccs-cloud"), "serve", "--config", str(path), "--log-level", "INFO"],
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    assert proc.stderr is not None
-    log: list[str] = []
-    for line in proc.stderr:  # the pool says when it serves: no guessing with sleeps
-        log.append(line)
-        if "serving" in line:
-            break
-    else:
-        pytest.fail("pool did not start:\n" + "".join(log))
-    cloud = NetTuple("127.0.0.1", config.listen.port)
-    yield Pool(config, path, config.pool.control_socket, cloud, proc)
-    proc.send_signal(signal.SIGTERM)
-    rest = proc.stderr.read()
-    assert proc.wait(timeout=30) == 0
-    assert "Traceback" not in rest, rest
+    with serve_pool(path, "--log-level", "INFO") as served:
+        yield served
 
 
 def run(coro: Any) -> Any:
     return asyncio.run(coro)
-
-
-def in_ddpc(fleet: FakeEdgeFleet, ids: list[int], fresh: int) -> bool:
-    """Each node's last ``fresh`` ticks applied fresh DDPC sequences."""
-    for i in ids:
-        rec = fleet.nodes[i].record
-        n = len(rec.k)
-        if n < fresh:
-            return False
-        for j in range(n - fresh, n):
-            if rec.source[j] != Source.FRESH or rec.mode[j] != Mode.DDPC:
-                return False
-    return True
 
 
 def tracking_error(rec: NodeRecord, reference: float, ticks: int) -> float:

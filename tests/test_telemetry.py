@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from common.compensator import delay_unit
@@ -349,6 +350,26 @@ def test_static_config_names_and_blueprint(recording: dict[str, Any]) -> None:
     assert reader.blueprints(), "the default blueprint travels in the file"
 
 
+def _views(item: Any) -> list[Any]:
+    """Every view under a blueprint container, depth first."""
+    if isinstance(item, rrb.Container):
+        return [view for child in item.contents for view in _views(child)]
+    return [item]
+
+
+def test_blueprint_queries_name_existing_entities() -> None:
+    """Rerun's query expressions know one wildcard, a trailing ``/**``: any other
+    ``*`` matches nothing and leaves its view empty (seen in the web viewer)."""
+    views = _views(layout.default_blueprint([1, 2]).root_container)
+    for view in views:
+        contents = view.contents
+        expressions = [contents] if isinstance(contents, str) else list(contents or [])
+        for expr in expressions:
+            assert "*" not in expr.removesuffix("/**"), (view.name, expr)
+    (delays,) = [v for v in views if v.name == "delays, all nodes (ms)"]
+    assert list(delays.contents) == [layout.node_path(n, layout.DELAY) for n in (1, 2)]
+
+
 def test_queue_drops_the_oldest_and_counts(tmp_path: Path) -> None:
     path = tmp_path / "drops.rrd"
     config = SinkConfig.new(rrd_path=path, capacity=10, flush_interval_s=3600.0)
@@ -389,8 +410,31 @@ def test_unreachable_viewer_blocks_nothing(tmp_path: Path) -> None:
     assert stats.dropped == 60  # the first 100 overflowed the 40-record queue
     assert stats.logged == TICKS - 60
     assert set(stats.outputs) == {"file", "connect"}
+    # Rerun took every batch and never delivered one: all counted dropped at close.
+    connect = stats.outputs["connect"]
+    assert (connect.records_dropped, connect.records_pending) == (stats.logged, 0)
+    assert stats.outputs["file"].records_dropped == 0
     rows, _ = read_back(path)
     assert rows[layout.node_path(1, layout.OUTPUT)].k == list(range(60, TICKS))
+
+
+@pytest.mark.timeout(90)
+def test_a_live_viewer_confirms_delivery(tmp_path: Path) -> None:
+    """gRPC to a server that is up (another sink serving): nothing pending, nothing dropped."""
+    port = closed_port()
+    server = TelemetrySink(SinkConfig.new(serve=True, serve_port=port, flush_interval_s=3600.0))
+    try:
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        client = TelemetrySink(SinkConfig.new(connect_url=url, flush_interval_s=3600.0))
+        for rec in exchanges(1, random.Random(3)):
+            client.submit(rec)
+        assert client.flush(timeout_s=60)
+        stats = client.close()
+    finally:
+        server.close()
+    connect = stats.outputs["connect"]
+    assert stats.logged == TICKS and connect.batches_sent >= 1
+    assert (connect.batches_dropped, connect.records_dropped, connect.records_pending) == (0, 0, 0)
 
 
 def test_serve_binds_loopback(tmp_path: Path) -> None:
