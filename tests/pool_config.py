@@ -16,9 +16,30 @@ from typing import Any
 
 from cloud_pool import ctl
 from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec
+from cloud_pool.ipc import NodeParams
 from common.config import CloudConfig, load_cloud_config
 from common.plant import BallBeamParams
 from common.protocol import Mode, NetTuple, Source
+
+#: Node parameters for the sans-I/O worker tests (test_ipc, test_fleet); vary with
+#: dataclasses.replace.
+NODE_PARAMS = NodeParams(
+    sample_period_ns=20_000_000,
+    horizon=10,
+    columns=100,
+    lam=0.1,
+    increment_penalty=0.0,
+    delay_aware=False,
+    pid_kp=9.0,
+    pid_ki=3.0,
+    pid_kd=7.5,
+    pid_filter_n=10.0,
+    u_min=-0.8,
+    u_max=0.8,
+    reference=0.2,
+    dither=0.01,
+    auto_switch=True,
+)
 
 BIN = Path(sys.executable).parent
 

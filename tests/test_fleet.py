@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from pool_config import NODE_PARAMS
 
 from cloud_pool import fleet as fleet_module
 from cloud_pool.fleet import POLICY, Answer, Fleet, clean_history
@@ -15,23 +16,7 @@ from common.pid import PidParams
 from common.plant import BallBeam, BallBeamParams
 from common.protocol import Mode
 
-PARAMS = NodeParams(
-    sample_period_ns=20_000_000,
-    horizon=10,
-    columns=40,
-    lam=0.01,
-    increment_penalty=0.0,
-    delay_aware=False,
-    pid_kp=9.0,
-    pid_ki=3.0,
-    pid_kd=7.5,
-    pid_filter_n=10.0,
-    u_min=-0.8,
-    u_max=0.8,
-    reference=0.2,
-    dither=0.01,
-    auto_switch=True,
-)
+PARAMS = dataclasses.replace(NODE_PARAMS, columns=40, lam=0.01)
 WINDOW = PARAMS.window  # 59 samples
 PLANT = BallBeamParams(substep=0.005)
 

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import struct
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from pool_config import NODE_PARAMS
 
 from cloud_pool.ipc import (
     Configure,
@@ -17,7 +19,6 @@ from cloud_pool.ipc import (
     Forget,
     HistoryRow,
     IpcError,
-    NodeParams,
     Outbox,
     Result,
     SampleRecord,
@@ -38,23 +39,7 @@ u32 = st.integers(0, 2**32 - 1)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 modes = st.sampled_from([Mode.PID, Mode.DDPC])
 
-PARAMS = NodeParams(
-    sample_period_ns=20_000_000,
-    horizon=10,
-    columns=100,
-    lam=0.1,
-    increment_penalty=0.0,
-    delay_aware=False,
-    pid_kp=9.0,
-    pid_ki=3.0,
-    pid_kd=7.5,
-    pid_filter_n=10.0,
-    u_min=-0.8,
-    u_max=0.8,
-    reference=0.2,
-    dither=0.01,
-    auto_switch=True,
-)
+PARAMS = NODE_PARAMS
 
 samples = st.builds(SampleRecord, u32, u64, u64, finite, finite, st.integers(-1, 2**63 - 1), u64)
 history = st.lists(st.builds(HistoryRow, u64, finite, finite), max_size=30).map(tuple)
@@ -121,7 +106,7 @@ def test_configure_with_out_of_range_params_is_refused() -> None:
     nan_lam = good[:lam_at] + struct.pack("!d", math.nan) + good[lam_at + 8 :]
     with pytest.raises(IpcError, match="non-finite"):
         decode_to_worker(batch(1, [nan_lam]))
-    limits = NodeParams(**{**{f: getattr(PARAMS, f) for f in PARAMS.__slots__}, "u_min": 0.9})
+    limits = dataclasses.replace(PARAMS, u_min=0.9)
     with pytest.raises(IpcError, match="out-of-range"):
         decode_to_worker(batch(1, [pack_command(Configure(1, limits, Mode.PID, ()))]))
 
