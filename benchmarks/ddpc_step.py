@@ -35,6 +35,11 @@ JSON keys (``--json`` prints one object):
     ``batched``: ``{"<B>": {"median_us", "p99_us", "steps", "state_mib"}}`` where the times are
     per plant-step (batched step time / B) and ``state_mib`` is the memory of the B Gram matrices,
     ``B (2N(m+p))^2`` floats, the dominant state;
+    ``factor_floor_us``: ``{"median_us", "p99_us", "steps"}`` of one LAPACK ``potrf`` of an
+    ``(n_c + 1)``-square SPD matrix, ``n_c = 2N(m+p)``: the ``O(n^3)`` part every step of the
+    fast and batched paths must do, measured in the same run. The batched path cannot go below
+    it per plant-step on one core, so ``batched / factor_floor`` says how much is overhead;
+    a per-step time below the floor needs an ``O(n^2)`` factor up/downdate in compiled code;
     ``targets``: ``{"fast_20x_reference": bool, "batched_10us_at_1000": bool | null}`` (checked
     only where the issue sets them, ``(30, 400)``; ``null`` elsewhere or when B=1000 not run).
 """
@@ -53,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy
+from scipy.linalg import lapack
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -132,6 +138,23 @@ def bench_batched(n: int, j: int, b: int, u: np.ndarray, y: np.ndarray, steps: i
     return out
 
 
+def bench_factor_floor(n: int, j: int, calls: int) -> dict:
+    """One ``potrf`` of an ``(n_c + 1)``-square SPD matrix, the size the fast path factorises.
+
+    Its cost does not depend on the values, so a random Gram matrix of ``j`` columns stands in.
+    """
+    n_c = 4 * n
+    z = np.random.default_rng(n).standard_normal((n_c + 1, j))
+    spd = z @ z.T + np.eye(n_c + 1)
+    work = np.empty_like(spd, order="F")
+
+    def step(_: int) -> None:
+        work[...] = spd
+        lapack.dpotrf(work, lower=0, overwrite_a=1, clean=0)
+
+    return summary(time_steps(step, 0, calls, warmup=5))
+
+
 def run(args: argparse.Namespace) -> dict:
     results = []
     for n, j in args.sizes:
@@ -142,6 +165,7 @@ def run(args: argparse.Namespace) -> dict:
         res["reference"] = bench_single("reference", n, j, u, y, ref_steps)
         res["fast"] = bench_single("fast", n, j, u, y, fast_steps)
         res["speedup_fast_vs_reference"] = res["reference"]["median_us"] / res["fast"]["median_us"]
+        res["factor_floor_us"] = bench_factor_floor(n, j, fast_steps)
         res["batched"] = {}
         for b in args.plants:
             work = b * (4 * n) ** 3  # ~ flops of one batched step, to bound the run time
@@ -175,18 +199,21 @@ def table(report: dict) -> str:
     lines = [
         f"load avg {report['machine']['load_avg']}, env {report['machine']['env']}",
         "per step, microseconds: median / p99   (batched: per plant-step)",
-        f"{'N':>3} {'j':>4} {'reference':>17} {'fast':>15} {'speedup':>8}  batched by plants B",
+        f"{'N':>3} {'j':>4} {'reference':>17} {'fast':>15} {'speedup':>8} {'potrf':>6}"
+        "  batched by plants B (x potrf floor)",
     ]
     for r in report["results"]:
+        floor = r["factor_floor_us"]["median_us"]
         bat = "  ".join(
-            f"B={b}: {v['median_us']:.1f}/{v['p99_us']:.1f} ({v['state_mib']:.0f} MiB)"
+            f"B={b}: {v['median_us']:.1f}/{v['p99_us']:.1f} ({v['median_us'] / floor:.1f}x,"
+            f" {v['state_mib']:.0f} MiB)"
             for b, v in r["batched"].items()
         )
         ref, fast = r["reference"], r["fast"]
         lines.append(
             f"{r['N']:>3} {r['j']:>4} {ref['median_us']:>8.0f}/{ref['p99_us']:<8.0f}"
             f" {fast['median_us']:>7.1f}/{fast['p99_us']:<7.1f}"
-            f" {r['speedup_fast_vs_reference']:>7.1f}x  {bat}"
+            f" {r['speedup_fast_vs_reference']:>7.1f}x {floor:>6.1f}  {bat}"
         )
     for r in report["results"]:
         for name, ok in r["targets"].items():
