@@ -514,7 +514,14 @@ class FrontCore:
         node.answered_k = rec.k
         late = now_ns - rec.t_recv_ns > node.period_ns
         control = Control(
-            rec.k, rec.t_edge_send_ns, rec.t_recv_ns, now_ns, rec.mode, late, rec.values
+            rec.k,
+            rec.t_edge_send_ns,
+            rec.t_recv_ns,
+            now_ns,
+            rec.mode,
+            late,
+            node.params.reference,
+            rec.values,
         )
         try:
             sent = self.endpoint.send(node.node_id, control, now_ns / 1e9)

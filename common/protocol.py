@@ -184,6 +184,9 @@ class Control:
     t_cloud_send_ns: int  # cloud clock
     mode: Mode
     late: bool  # computed after it could still be applied in full
+    #: The cloud's reference for the node when it computed this sequence; the edge's
+    #: fallback controller holds the newest one received (an operator may change it).
+    reference: float
     values: tuple[float, ...]
 
 
@@ -228,7 +231,7 @@ class Drop:
 _HELLO = struct.Struct("!I18sI16s")
 _BIND_REPLY = struct.Struct("!18sHHHId")
 _SAMPLE = struct.Struct("!QQddiiIiiBBq")
-_CONTROL_HEAD = struct.Struct("!QQQQBBH")
+_CONTROL_HEAD = struct.Struct("!QQQQBBHd")
 _KEEPALIVE = struct.Struct("!Q")
 _GOODBYE = struct.Struct("!B")
 _REJECT = struct.Struct("!H")
@@ -356,8 +359,8 @@ def _encode_payload(msg: Message) -> bytes:
             )
         case Control():
             check_horizon(len(msg.values))
-            if not _finite(*msg.values):
-                raise ValueError("control values must be finite")
+            if not _finite(msg.reference, *msg.values):
+                raise ValueError("control values and reference must be finite")
             head = _CONTROL_HEAD.pack(
                 msg.k,
                 msg.t_edge_send_ns,
@@ -366,6 +369,7 @@ def _encode_payload(msg: Message) -> bytes:
                 msg.mode,
                 int(msg.late),
                 len(msg.values),
+                msg.reference,
             )
             return head + struct.pack(f"!{len(msg.values)}d", *msg.values)
         case Keepalive():
@@ -392,16 +396,16 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         return Sample(k, t_send, u, y, delay, tau, losses, jitter, rtt, mode_m, source_m, answered)
     if msg_type == MsgType.CONTROL:
-        k, t_send, t_recv, t_out, mode, late, horizon = _CONTROL_HEAD.unpack_from(payload)
+        k, t_send, t_recv, t_out, mode, late, horizon, ref = _CONTROL_HEAD.unpack_from(payload)
         mode_m = _MODES.get(mode)
-        if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode_m is None:
+        if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode_m is None or not _finite(ref):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         if len(payload) != _CONTROL_HEAD.size + 8 * horizon:
             raise _BadPayload(DropReason.BAD_LENGTH)
         values = struct.unpack_from(f"!{horizon}d", payload, _CONTROL_HEAD.size)
         if not _finite(*values):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
-        return Control(k, t_send, t_recv, t_out, mode_m, bool(late), values)
+        return Control(k, t_send, t_recv, t_out, mode_m, bool(late), ref, values)
     if msg_type == MsgType.HELLO:
         node_id, internal, period, software = _HELLO.unpack(payload)
         if period == 0:

@@ -17,7 +17,10 @@ Per tick ``k`` (the caller has just read ``y(k)`` from the drive)::
 
 The fallback PID tracks every applied input, so taking over from the cloud is
 bumpless; handing back is immediate (the cloud's DDPC anchors on the inputs it
-received). Times are integer nanoseconds of the edge's monotonic clock.
+received). Its reference is the one the newest accepted CONTROL carries (the
+operator may have changed the cloud's since the edge started); the configured
+one only until the first CONTROL arrives. Times are integer nanoseconds of the
+edge's monotonic clock.
 """
 
 from __future__ import annotations
@@ -88,7 +91,7 @@ class EdgeCore:
         Local PID used when the cloud's sequence is exhausted or the cloud is
         silent; its gains are the cloud's bootstrap gains by default.
     reference
-        The fallback's reference (the cloud's own reference is not sent down).
+        The fallback's reference until the first accepted CONTROL brings the cloud's.
     sample_period_ns
         Ts.
     """
@@ -152,6 +155,8 @@ class EdgeCore:
                     self._answered_k = event.control.k
                 if offer.status is OfferStatus.ACCEPTED:
                     self.counters.controls_accepted += 1
+                    # The newest sequence's reference: an older one (reordered) is stale.
+                    self.reference = event.control.reference
                 else:
                     self.counters.controls_ignored += 1
             elif isinstance(event, Dropped):

@@ -35,7 +35,7 @@ from common.bind import (
     SampleReceived,
 )
 from common.config import ConfigError, load_edge_config
-from common.defaults import HORIZON_N, LAMBDA, WINDOW_J
+from common.defaults import HORIZON_N, LAMBDA, REFERENCE_M, WINDOW_J
 from common.pid import Pid
 from common.protocol import Control, Mode, NetTuple, RejectReason, Sample
 
@@ -60,6 +60,9 @@ class FakeCloud(asyncio.DatagramProtocol):
         N announced in the bind reply.
     mode
         Mode stamped on every control sequence.
+    reference
+        Reference stamped on every control sequence (the edge's fallback holds it);
+        :attr:`reference` may be changed while it runs, as ``set-reference`` does.
     on_sample
         Called for every authenticated sample, answered or not.
     """
@@ -72,6 +75,7 @@ class FakeCloud(asyncio.DatagramProtocol):
         delay_s: float = 0.0,
         horizon: int = HORIZON_N,
         mode: Mode = Mode.DDPC,
+        reference: float = REFERENCE_M,
         on_sample: SampleHook | None = None,
     ) -> None:
         self.endpoint = CloudEndpoint(keys, counter_epoch=int(time.time()))
@@ -79,6 +83,7 @@ class FakeCloud(asyncio.DatagramProtocol):
         self.delay_s = delay_s
         self._horizon = horizon
         self._mode = mode
+        self.reference = reference
         self._on_sample = on_sample
         self._transport: asyncio.DatagramTransport | None = None
         #: While False the cloud is silent: nothing is answered (``on_sample`` still sees samples).
@@ -129,6 +134,7 @@ class FakeCloud(asyncio.DatagramProtocol):
             time.monotonic_ns(),
             self._mode,
             False,
+            self.reference,
             values,
         )
         self.answers += 1
@@ -212,7 +218,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         HORIZON_N,
     )
     keys = {config.key_id: (config.node_id, config.key_file.secret)}
-    cloud = FakeCloud(keys, answer, delay_s=args.delay_ms / 1000, mode=Mode.PID)
+    cloud = FakeCloud(
+        keys,
+        answer,
+        delay_s=args.delay_ms / 1000,
+        mode=Mode.PID,
+        reference=config.fallback.reference_m,
+    )
     asyncio.run(_serve(args.listen, config.cloud.port, cloud))
     return 0
 

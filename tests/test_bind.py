@@ -494,7 +494,7 @@ def test_send_seals_with_a_per_node_downlink_counter() -> None:
     ep, one, two = endpoint(), FakeEdge(1), FakeEdge(2)
     bound(ep, one, at(5001))
     bound(ep, two, at(5002))
-    control = Control(1, 2, 3, 4, Mode.DDPC, False, (0.5,) * 10)
+    control = Control(1, 2, 3, 4, Mode.DDPC, False, 0.2, (0.5,) * 10)
     counters = []
     for _ in range(3):
         out = ep.send(1, control, 0.5)

@@ -44,6 +44,7 @@ def seq(k: int, n_values: int = 10, mode: Mode = Mode.DDPC) -> Control:
         t_cloud_send_ns=6,
         mode=mode,
         late=False,
+        reference=0.2,
         values=tuple(float(k + 1 + i) for i in range(n_values)),
     )
 
@@ -296,7 +297,7 @@ def test_compensator_output_is_clamped_and_nan_becomes_safe() -> None:
     comp = make(limits=ActuatorLimits(u_min=-0.5, u_max=0.5, safe=0.05))
     comp.choose(100, tick(100))
     values = (0.9, math.nan, -3.0, 0.2)
-    control = Control(100, sent(100), 0, 0, Mode.DDPC, False, values)
+    control = Control(100, sent(100), 0, 0, Mode.DDPC, False, 0.2, values)
     comp.offer(control, sent(100) + 5 * MS)
     choices = [comp.choose(n, tick(n)) for n in range(101, 105)]
     assert [c.u for c in choices] == [0.5, 0.05, -0.5, 0.2]
@@ -307,7 +308,7 @@ def test_rate_limit_uses_the_previously_applied_command() -> None:
     limits = ActuatorLimits(u_min=-1.0, u_max=1.0, safe=0.0, max_rate=5.0)
     comp = make(limits=limits)
     comp.choose(100, tick(100))
-    control = Control(100, sent(100), 0, 0, Mode.DDPC, False, (1.0, 1.0))
+    control = Control(100, sent(100), 0, 0, Mode.DDPC, False, 0.2, (1.0, 1.0))
     comp.offer(control, sent(100) + 5 * MS)
     choice = comp.choose(101, tick(101), previous_u=0.3)
     assert choice.u == pytest.approx(0.4)  # 5 rad/s * 20 ms

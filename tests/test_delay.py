@@ -59,7 +59,7 @@ def test_offset_is_floored_to_a_nanosecond() -> None:
 
 
 def test_from_control_takes_the_echoed_and_cloud_stamps() -> None:
-    control = Control(7, 100, 200, 250, Mode.DDPC, False, (0.0,))
+    control = Control(7, 100, 200, 250, Mode.DDPC, False, 0.2, (0.0,))
     assert ExchangeStamps.from_control(control, 400) == ExchangeStamps(100, 200, 250, 400)
 
 

@@ -7,6 +7,7 @@ element the compensator chose.
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -56,6 +57,7 @@ class Link:
     down_ticks: int = 0
     cloud_up: bool = True
     deliver_frac: float = 0.6  # where in the tick replies reach the edge
+    reference: float = 0.2  # the cloud's reference, carried in every CONTROL
     cloud: CloudEndpoint = field(
         default_factory=lambda: CloudEndpoint({1: (1, KEY)}, counter_epoch=0)
     )
@@ -87,8 +89,9 @@ class Link:
                     self.samples.append(s)
                     values = tuple(float(s.k + 1 + i) for i in range(HORIZON))
                     control = Control(
-                        s.k, s.t_send_ns, int(now * 1e9), int(now * 1e9), Mode.DDPC, False, values
-                    )
+                        s.k, s.t_send_ns, int(now * 1e9), int(now * 1e9), Mode.DDPC, False,
+                        self.reference, values,
+                    )  # fmt: skip
                     out = self.cloud.send(1, control, now)
                 else:
                     continue
@@ -187,6 +190,20 @@ def test_fallback_takeover_is_bumpless() -> None:
     # y and r are constant, so the PID output continues from the last applied value.
     assert silent[first_fb][1] == pytest.approx(before, abs=1e-9)
     assert last_cloud_u != 0.0
+
+
+def test_fallback_holds_the_reference_the_cloud_sent_last() -> None:
+    core = make_core()  # configured with r = 0.2, and the plant sits at y = 0.2
+    link = Link(core, reference=0.3)  # the operator moved the cloud's reference
+    link.run(range(0, 30))
+    assert core.reference == 0.3
+    link.cloud_up = False
+    silent = link.run(range(30, 60))
+    fallback = [u for _, u, mode, _ in silent if mode is Mode.FALLBACK]
+    # r - y = 0.1 > 0: the fallback PID's integral pushes u up tick after tick (with the
+    # configured r = 0.2 it would hold u still).
+    assert len(fallback) > 10
+    assert all(b > a for a, b in itertools.pairwise(fallback))
 
 
 def test_no_samples_before_the_bind_and_bound_event_reported() -> None:

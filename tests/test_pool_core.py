@@ -391,7 +391,7 @@ def test_telemetry_records_carry_the_fourth_stamp_from_the_next_sample() -> None
 
     for k in (1, 2, 3):
         tap.sample(7, sample(k), t_recv_ns=1000 * k + 100, reference=0.2)
-    control = Control(3, 3000, 3100, 3200, Mode.DDPC, False, (0.1,))
+    control = Control(3, 3000, 3100, 3200, Mode.DDPC, False, 0.2, (0.1,))
     tap.answer(7, 3, control, compute_ns=50)  # 1 and 2 were skipped by the worker
     assert [(r.k, r.skipped) for r in sink.records] == [(1, True), (2, True)]  # type: ignore[attr-defined]
     tap.sample(7, sample(4, answered=3, delay_us=5), t_recv_ns=4100, reference=0.2)

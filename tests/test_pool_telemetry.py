@@ -517,7 +517,9 @@ def _sample(k: int, answered_k: int, delay_us: int = 1500) -> Sample:
 
 
 def _control(k: int) -> Control:
-    return Control(k, k * TS_NS, k * TS_NS + 100, k * TS_NS + 200, Mode.DDPC, False, (0.0,) * 3)
+    return Control(
+        k, k * TS_NS, k * TS_NS + 100, k * TS_NS + 200, Mode.DDPC, False, 0.2, (0.0,) * 3
+    )
 
 
 def test_the_tap_submits_a_nodes_records_in_k_order_and_flushes_unanswered_ones() -> None:

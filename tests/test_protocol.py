@@ -71,7 +71,7 @@ PAYLOAD_LEN: dict[type, int] = {
     Goodbye: 1,
     Reject: 2,
 }
-CONTROL_HEAD_LEN = 36
+CONTROL_HEAD_LEN = 44
 ALLOWED: dict[type, frozenset[Direction]] = {
     Hello: frozenset({UP}),
     BindReply: frozenset({DOWN}),
@@ -172,6 +172,7 @@ controls = st.builds(
     t_cloud_send_ns=u64,
     mode=st.sampled_from(Mode),
     late=st.booleans(),
+    reference=finite,
     # Draw N first so that every horizon 1..MAX_HORIZON is equally likely.
     values=st.integers(1, MAX_HORIZON).flatmap(control_values),
 )
@@ -214,8 +215,8 @@ def example_messages() -> list[tuple[Message, Direction]]:
             ),
             UP,
         ),
-        (Control(1000, 5 * 10**9, 7, 8, Mode.DDPC, False, (0.5,)), DOWN),
-        (Control(2**64 - 1, 0, 1, 2, Mode.PID, True, tuple(range(MAX_HORIZON))), DOWN),
+        (Control(1000, 5 * 10**9, 7, 8, Mode.DDPC, False, 0.2, (0.5,)), DOWN),
+        (Control(2**64 - 1, 0, 1, 2, Mode.PID, True, 0.2, tuple(range(MAX_HORIZON))), DOWN),
         (Keepalive(123), UP),
         (Keepalive(456), DOWN),
         (Goodbye(0), UP),
@@ -252,7 +253,7 @@ def test_control_round_trip_at_every_horizon() -> None:
     extremes = [0.0, -0.0, 5e-324, -1.7976931348623157e308, 1.0]
     for n in range(1, MAX_HORIZON + 1):
         values = tuple(extremes[:n]) + tuple(rng.uniform(-1e6, 1e6) for _ in range(n - 5))
-        msg = Control(n, 2, 3, 4, Mode.DDPC, n % 2 == 0, values[:n])
+        msg = Control(n, 2, 3, 4, Mode.DDPC, n % 2 == 0, 0.2, values[:n])
         datagram = seal(msg, key_id=KEY_ID, counter=n, key=KEY, direction=DOWN)
         assert len(datagram) == HEADER_LEN + CONTROL_HEAD_LEN + 8 * n + TAG_LEN
         assert open_datagram(datagram, keys(), DOWN) == Packet(KEY_ID, n, DOWN, msg)
@@ -456,9 +457,14 @@ PEER = NetTuple("10.0.0.1", 5000).pack()
 
 
 def control_payload(
-    values: tuple[float, ...], *, n: int | None = None, mode: int = 1, late: int = 0
+    values: tuple[float, ...],
+    *,
+    n: int | None = None,
+    mode: int = 1,
+    late: int = 0,
+    ref: float = 0.2,
 ) -> bytes:
-    head = struct.pack("!QQQQBBH", 1, 2, 3, 4, mode, late, len(values) if n is None else n)
+    head = struct.pack("!QQQQBBHd", 1, 2, 3, 4, mode, late, len(values) if n is None else n, ref)
     return head + struct.pack(f"!{len(values)}d", *values)
 
 
@@ -542,19 +548,19 @@ def test_hand_signed_valid_payloads_are_accepted() -> None:
 # --- encode side: our own bugs raise ---------------------------------------------------
 
 
-def test_horizon_limit_is_141_and_the_largest_control_fits() -> None:
-    assert MAX_HORIZON == (MAX_DATAGRAM - HEADER_LEN - CONTROL_HEAD_LEN - TAG_LEN) // 8 == 141
-    largest = Control(0, 0, 0, 0, Mode.DDPC, False, (1.0,) * MAX_HORIZON)
+def test_horizon_limit_is_140_and_the_largest_control_fits() -> None:
+    assert MAX_HORIZON == (MAX_DATAGRAM - HEADER_LEN - CONTROL_HEAD_LEN - TAG_LEN) // 8 == 140
+    largest = Control(0, 0, 0, 0, Mode.DDPC, False, 0.2, (1.0,) * MAX_HORIZON)
     assert len(seal(largest, key_id=1, counter=1, key=KEY, direction=DOWN)) <= MAX_DATAGRAM
     assert HEADER_LEN + CONTROL_HEAD_LEN + 8 * (MAX_HORIZON + 1) + TAG_LEN > MAX_DATAGRAM
-    too_big = Control(0, 0, 0, 0, Mode.DDPC, False, (1.0,) * (MAX_HORIZON + 1))
+    too_big = Control(0, 0, 0, 0, Mode.DDPC, False, 0.2, (1.0,) * (MAX_HORIZON + 1))
     with pytest.raises(ValueError, match=rf"1\.\.{MAX_HORIZON}\b"):
         seal(too_big, key_id=1, counter=1, key=KEY, direction=DOWN)
 
 
 @pytest.mark.parametrize("horizon", [0, -1, MAX_HORIZON + 1, 1000])
 def test_check_horizon_names_the_limit(horizon: int) -> None:
-    with pytest.raises(ValueError, match=rf"N={horizon}\b.*1\.\.141\b.*1200"):
+    with pytest.raises(ValueError, match=rf"N={horizon}\b.*1\.\.140\b.*1200"):
         check_horizon(horizon)
 
 
@@ -563,16 +569,16 @@ def test_check_horizon_accepts_the_range(horizon: int) -> None:
     check_horizon(horizon)
 
 
-CTRL = Control(1, 2, 3, 4, Mode.DDPC, False, (1.0,))
+CTRL = Control(1, 2, 3, 4, Mode.DDPC, False, 0.2, (1.0,))
 
 
 @pytest.mark.parametrize(
     ("msg", "direction", "match"),
     [
-        (Control(1, 2, 3, 4, Mode.DDPC, False, (1.0, NAN)), DOWN, "finite"),
-        (Control(1, 2, 3, 4, Mode.DDPC, False, (INF,)), DOWN, "finite"),
-        (Control(1, 2, 3, 4, Mode.DDPC, False, ()), DOWN, "N=0"),
-        (Control(-1, 2, 3, 4, Mode.DDPC, False, (1.0,)), DOWN, "out of range"),
+        (Control(1, 2, 3, 4, Mode.DDPC, False, 0.2, (1.0, NAN)), DOWN, "finite"),
+        (Control(1, 2, 3, 4, Mode.DDPC, False, 0.2, (INF,)), DOWN, "finite"),
+        (Control(1, 2, 3, 4, Mode.DDPC, False, 0.2, ()), DOWN, "N=0"),
+        (Control(-1, 2, 3, 4, Mode.DDPC, False, 0.2, (1.0,)), DOWN, "out of range"),
         (Sample(1, 2, NAN, 0.0, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE), UP, "finite"),
         (Sample(1, 2, 0.0, -INF, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE), UP, "finite"),
         (Sample(1, 2, 0.0, 0.0, 2**31, -1, 0, 0, -1, Mode.HOLD, Source.NONE), UP, "out of range"),
@@ -584,7 +590,7 @@ CTRL = Control(1, 2, 3, 4, Mode.DDPC, False, (1.0,))
             UP,
             "out of range",
         ),
-        (BindReply(NetTuple("10.0.0.1", 1), 130, MAX_HORIZON + 1, 100, 20_000, 0.1), DOWN, "141"),
+        (BindReply(NetTuple("10.0.0.1", 1), 130, MAX_HORIZON + 1, 100, 20_000, 0.1), DOWN, "140"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, 10, 100, 20_000, NAN), DOWN, "lambda"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, 10, 100, 20_000, -0.5), DOWN, "lambda"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, 10, 100, 0, 0.1), DOWN, "period"),
@@ -808,6 +814,7 @@ _FIELDS: dict[int, tuple[tuple[str, str], ...]] = {
         ("mode", "B"),
         ("late", "B"),
         ("horizon", "H"),
+        ("reference", "d"),
     ),
 }
 _HEADER_FIELDS = (
@@ -827,7 +834,7 @@ def render_dump(datagram: bytes) -> str:
     msg_type = datagram[3]
     fields = [(name, code, "") for name, code in (*_HEADER_FIELDS, *_FIELDS[msg_type])]
     if msg_type == MsgType.CONTROL:
-        (n,) = struct.unpack_from("!H", datagram, HEADER_LEN + CONTROL_HEAD_LEN - 2)
+        (n,) = struct.unpack_from("!H", datagram, HEADER_LEN + CONTROL_HEAD_LEN - 10)
         fields += [(f"u_f[{i}]", "d", f"  for tick k+{1 + i}") for i in range(n)]
     lines = ["offset  bytes                    field = value"]
     offset = 0
@@ -897,9 +904,9 @@ def test_doc_peer_interoperates_with_the_codec() -> None:
         UP,
         Sample(1000, 5 * 10**9, 0.25, 0.1875, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE),
     )
-    msg = Control(1000, 5 * 10**9, 6, 7, Mode.DDPC, True, (0.5, -0.25, 1.0))
+    msg = Control(1000, 5 * 10**9, 6, 7, Mode.DDPC, True, 0.2, (0.5, -0.25, 1.0))
     down = seal(msg, key_id=KEY_ID, counter=18, key=KEY, direction=DOWN)
-    assert peer["open_control"](KEY, KEY_ID, down) == (18, 1000, (0.5, -0.25, 1.0))
+    assert peer["open_control"](KEY, KEY_ID, down) == (18, 1000, 0.2, (0.5, -0.25, 1.0))
     assert peer["open_control"](OTHER_KEY, KEY_ID, down) is None
     assert peer["open_control"](KEY, KEY_ID + 1, down) is None
     assert peer["open_control"](KEY, KEY_ID, down[:-1]) is None
@@ -910,7 +917,10 @@ def signed_controls(draw: st.DrawFn) -> bytes:
     """Authenticated CONTROL-typed datagrams with arbitrary head fields and values."""
     values = draw(st.lists(st.floats() | st.sampled_from([NAN, INF]), max_size=MAX_HORIZON + 1))
     horizon = draw(st.just(len(values)) | u16)  # usually right, sometimes not
-    head = struct.pack("!QQQQBBH", *draw(st.tuples(u64, u64, u64, u64, u8, u8)), horizon)
+    reference = draw(st.floats() | st.sampled_from([NAN, INF]))
+    head = struct.pack(
+        "!QQQQBBHd", *draw(st.tuples(u64, u64, u64, u64, u8, u8)), horizon, reference
+    )
     direction = draw(st.sampled_from(Direction))
     return sign(MsgType.CONTROL, direction, head + struct.pack(f"!{len(values)}d", *values))
 
@@ -922,7 +932,8 @@ def test_doc_peer_accepts_exactly_what_the_codec_accepts(datagram: bytes) -> Non
     peer = doc_peer()["open_control"](KEY, KEY_ID, datagram)
     if isinstance(codec, Packet):
         assert isinstance(codec.message, Control)
-        assert peer == (codec.counter, codec.message.k, codec.message.values)
+        message = codec.message
+        assert peer == (codec.counter, message.k, message.reference, message.values)
     else:
         assert peer is None, codec
 
@@ -950,7 +961,7 @@ def test_doc_type_table_matches_the_code() -> None:
         cls = TYPE_NAMES[name]
         assert MsgType[name] == int(value)
         assert frozenset(Direction[w] for w in way.split(" or ")) == ALLOWED[cls]
-        expected = f"36 + 8·N, N = 1..{MAX_HORIZON}" if cls is Control else str(PAYLOAD_LEN[cls])
+        expected = f"44 + 8·N, N = 1..{MAX_HORIZON}" if cls is Control else str(PAYLOAD_LEN[cls])
         assert size == expected
     # The messages really use those type bytes.
     for msg, direction in example_messages():

@@ -147,7 +147,9 @@ def make_sample(k: int, now: float) -> Sample:
 
 
 def answer(s: Sample, k: int | None = None) -> Control:
-    return Control(k if k is not None else s.k, s.t_send_ns, 1, 2, Mode.PID, False, (0.5,) * 10)
+    return Control(
+        k if k is not None else s.k, s.t_send_ns, 1, 2, Mode.PID, False, 0.2, (0.5,) * 10
+    )
 
 
 def is_hello(datagram: bytes) -> bool:

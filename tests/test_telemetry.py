@@ -513,7 +513,7 @@ def test_records_module_stays_light() -> None:
 
 def test_record_from_messages_converts_units() -> None:
     sample = Sample(7, 123, 0.1, 0.2, 9_000, 2, 3, 40, -1, Mode.DDPC, Source.FRESH)
-    control = Control(7, 123, 456, 789, Mode.DDPC, True, (0.5, 0.6))
+    control = Control(7, 123, 456, 789, Mode.DDPC, True, 0.2, (0.5, 0.6))
     rec = ExchangeRecord.from_messages(
         4, sample, control, t_ns=456, r=0.2, t_cloud_recv_ns=456, compute_ns=300
     )
