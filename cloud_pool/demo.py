@@ -84,6 +84,10 @@ LAMBDA = 1e-3
 #: PRBS excitation added by the pool during the PID bootstrap (rad): without it
 #: closed-loop data do not determine Lu and the pool refuses to switch.
 DITHER_RAD = 0.01
+#: PRBS excitation added by the pool during DDPC (rad): at rest the sliding window
+#: otherwise loses the excitation that determines Lu within seconds, and a later
+#: reference step then often starts the wrong way, by centimetres (docs/demo.md).
+DDPC_DITHER_RAD = 0.005
 #: Input limits, inside the fake drive's 45-degree servo stop.
 U_LIMIT_RAD = 0.7
 
@@ -476,6 +480,7 @@ def _cloud_toml(plan: RunPlan, work: Path, port: int) -> Path:
             f"lambda = {LAMBDA}",
             # The paper's plain PID has no excitation; the others need it to switch.
             f"dither_rad = {0.0 if node.pid_only else DITHER_RAD}",
+            f"ddpc_dither_rad = {0.0 if node.pid_only else DDPC_DITHER_RAD}",
             f"delay_aware = {'true' if node.delay_aware else 'false'}",
             f"u_min_rad = {-U_LIMIT_RAD}",
             f"u_max_rad = {U_LIMIT_RAD}",

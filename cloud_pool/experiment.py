@@ -49,6 +49,7 @@ import numpy.typing as npt
 
 from cloud_pool.demo import (
     COLUMNS_J,
+    DDPC_DITHER_RAD,
     DITHER_RAD,
     END_MARGIN_M,
     EXIT_OK,
@@ -586,10 +587,10 @@ def _verdict_lines(collected: Collected, profiles: Sequence[str], seeds: int) ->
                 f"mm), {cell(spread(wrong_p), 1e3, 1)} mm under PID. Between seeds the step IAE "
                 f"of a DDPC condition varies by {min(cv_d) * 100:.0f}–{max(cv_d) * 100:.0f} % "
                 f"(sd / mean; median {cv_p * 100:.0f} %), the PID's by at most "
-                f"{max(cv_pid) * 100:.0f} %. A likely cause, not proven here: the pool dithers "
-                "only during the bootstrap, so after seconds at rest the 2.8 s Hankel window "
-                "holds little excitation and the predictor the step starts from is poorly "
-                "determined; the paper's figures show no such wrong-way start."
+                f"{max(cv_pid) * 100:.0f} %. The pool keeps a {DDPC_DITHER_RAD:g} rad PRBS "
+                "dither on during DDPC so that the 2.8 s Hankel window stays exciting at rest "
+                "(without it an earlier run started 24 of 48 DDPC steps the wrong way); the "
+                "paper's figures show no wrong-way start."
             )
         # The blackout falls inside the outage profile's step window: leave it out.
         rest = [
@@ -609,8 +610,8 @@ def _verdict_lines(collected: Collected, profiles: Sequence[str], seeds: int) ->
         if rest and at_switch:
             fewer = compare(spread(at_switch), spread(rest)) == "lower than"
             reading = (
-                "consistent with the window's excitation (kept up by the pool only during the "
-                "bootstrap) deciding it"
+                "consistent with the window's excitation deciding it (the bootstrap's dither "
+                "is larger than the DDPC's)"
                 if fewer
                 else "in this run the two do not differ beyond their spread"
             )
@@ -699,7 +700,8 @@ def results_markdown(
         f"- **Cloud**: one `dpccs-cloud` pool per batch. DDPC N = {HORIZON_N}, j = {COLUMNS_J} "
         f"(switch after 2N + j − 1 = {2 * HORIZON_N + COLUMNS_J - 1} samples), λ = {LAMBDA:g}, "
         f"bootstrap PID (9.0, 3.0, 7.5) with a {DITHER_RAD:g} rad PRBS dither (none for "
-        f"`pid`), inputs within ±{U_LIMIT_RAD:g} rad.",
+        f"`pid`), a {DDPC_DITHER_RAD:g} rad PRBS dither during DDPC, inputs within "
+        f"±{U_LIMIT_RAD:g} rad.",
         f"- **Schedule**: r = {R0_M:g} m from the start; every condition but `switch-step` steps "
         f"to {R1_M:g} m at {step_at:g} s; `switch-step` steps to {R1_M:g} m as soon as the pool "
         f"reports DDPC. {duration:g} s per batch, {seeds} seed(s); a seed changes the "
@@ -733,10 +735,9 @@ def results_markdown(
         if profile == "outage":
             lines += [
                 "During the blackout every edge falls back to its local PID, which holds the "
-                f"reference of its own configuration ({R0_M:g} m), not the {R1_M:g} m the pool "
-                f"set at the step, so the ball drifts back towards {R0_M:g} m until the network "
-                "returns (`fig-outage.png`). That, rather than the controllers, makes these "
-                "step figures larger than the other profiles'.",
+                "reference of the last control sequence it received (the pool's, "
+                f"{R1_M:g} m after the step), until the network returns and the pool resumes "
+                "(`fig-outage.png`); the step figures include that stretch of PID control.",
                 "",
             ]
     lines += ["## Against the paper's claims", "", *_verdict_lines(collected, profiles, seeds), ""]
@@ -745,9 +746,9 @@ def results_markdown(
         "plant is a simulation, not the lab's ball-beam; the network is an emulator fitted to "
         "the paper's min/mean/max (round trips split half per direction); λ and N were chosen "
         "for this plant (the paper gives neither); the pool adds a PRBS dither during the "
-        "bootstrap and blends PID into DDPC over 0.5 s; and this machine runs every process "
-        "on 2 shared cores, so the edge's tick and the drive occasionally run late (see "
-        "`drive_holds` in `results.json`).",
+        "bootstrap and during DDPC and blends PID into DDPC over 0.5 s; and this machine "
+        "runs every process on 2 shared cores, so the edge's tick and the drive "
+        "occasionally run late (see `drive_holds` in `results.json`).",
         "",
         "## Figures",
         "",

@@ -2,14 +2,15 @@
 
 Per node the policy is :class:`cloud_pool.switching.SwitchingController`'s (PID bootstrap
 with optional PRBS dither while the window fills, an excitation check, a bumpless blend
-into DDPC, lost samples filled or the bootstrap restarted) and a test holds the two to the
-same sequences. One deliberate difference: the PID is not tracked sample by sample while
-DDPC runs (that would cost every node every step); when DDPC hands back (``set_mode`` PID,
-a numerical failure) the PID takes over from the input applied last. Otherwise what
-differs is the arithmetic's layout: the DDPC data of every node sharing
-``(N, j, lambda, mu)`` live in one :class:`~cloud_pool.ddpc.BatchedDdpc`, so a worker
-pushes the samples of all due nodes in one vectorised call and computes all their DDPC
-sequences in another, instead of paying ~100 µs of per-call overhead per node.
+into DDPC, an optional PRBS dither during DDPC, lost samples filled or the bootstrap
+restarted) and a test holds the two to the same sequences. One deliberate difference: the
+PID is not tracked sample by sample while DDPC runs (that would cost every node every
+step); when DDPC hands back (``set_mode`` PID, a numerical failure) the PID takes over
+from the input applied last. Otherwise what differs is the arithmetic's layout: the DDPC
+data of every node sharing ``(N, j, lambda, mu)`` live in one
+:class:`~cloud_pool.ddpc.BatchedDdpc`, so a worker pushes the samples of all due nodes in
+one vectorised call and computes all their DDPC sequences in another, instead of paying
+~100 µs of per-call overhead per node.
 
 Two more things a pool needs that a single controller does not:
 
@@ -55,7 +56,7 @@ from cloud_pool.ipc import (
     NodeParams,
     SampleRecord,
 )
-from cloud_pool.switching import SwitchingParams, prbs
+from cloud_pool.switching import SwitchingParams, prbs, prbs_rows
 from common.pid import Pid, PidParams
 from common.protocol import Mode
 
@@ -475,15 +476,20 @@ class Fleet:
         node.blending = POLICY.blend_samples > 0
         node.blend_done = 0
 
-    def _dither(self, node: _Node, k: int) -> list[float]:
+    @staticmethod
+    def _dithered(node: _Node, k: int, values: Sequence[float], amplitude: float) -> list[float]:
+        """``values`` (element i for tick k + 1 + i) plus the node's PRBS, within the limits."""
         p = node.params
-        return [p.dither * prbs(k + 1 + i, node.node_id) for i in range(p.horizon)]
+        return [
+            min(max(v + amplitude * prbs(k + 1 + i, node.node_id), p.u_min), p.u_max)
+            for i, v in enumerate(values)
+        ]
 
     def _pid_answer(self, node: _Node, rec: SampleRecord, skipped: int) -> Answer:
         p = node.params
         u = node.pid.update(node.reference, rec.y, node.elapsed(rec.k))
         if p.dither > 0.0:
-            values = tuple(min(max(u + d, p.u_min), p.u_max) for d in self._dither(node, rec.k))
+            values = tuple(self._dithered(node, rec.k, (u,) * p.horizon, p.dither))
         else:
             values = (u,) * p.horizon
         return self._sent(node, rec, Mode.PID, values, skipped)
@@ -527,7 +533,10 @@ class Fleet:
             node.mode = Mode.DDPC
             events.append(Event(node.node_id, rec.k, EventKind.RESUMED, Mode.DDPC, 0.0))
         values = np.clip(seq, p.u_min, p.u_max).tolist()
+        if p.ddpc_dither > 0.0:
+            values = self._dithered(node, rec.k, values, p.ddpc_dither)
         if committed:
+            # Committed inputs go back exactly as sent (their dither is already in them).
             values[: len(committed)] = committed
         return self._sent(node, rec, Mode.DDPC, tuple(values), skipped)
 
@@ -572,9 +581,22 @@ class Fleet:
                     node.pid.track(rec.u, node.reference, rec.y)
                     events.append(Event(node.node_id, rec.k, EventKind.FAILED, Mode.PID, 0.0))
                     seqs[i] = 0.0
-        lo = np.fromiter((node.params.u_min for node, _, _ in items), np.float64, len(items))
-        hi = np.fromiter((node.params.u_max for node, _, _ in items), np.float64, len(items))
-        rows: list[list[float]] = np.clip(seqs, lo[:, None], hi[:, None]).tolist()
+        count = len(items)
+        lo = np.fromiter((node.params.u_min for node, _, _ in items), np.float64, count)[:, None]
+        hi = np.fromiter((node.params.u_max for node, _, _ in items), np.float64, count)[:, None]
+        clipped = np.clip(seqs, lo, hi)
+        amplitude = np.fromiter(
+            (node.params.ddpc_dither for node, _, _ in items), np.float64, count
+        )
+        dither: np.ndarray | None = None
+        if amplitude.any():
+            # Element i is for tick k + 1 + i: every sequence agrees on a tick's dither.
+            first = np.fromiter((rec.k + 1 for _, rec, _ in items), np.intp, count)
+            seeds = np.fromiter((node.node_id for node, _, _ in items), np.intp, count)
+            dither = amplitude[:, None] * prbs_rows(first, seeds, seqs.shape[1])
+            rows: list[list[float]] = np.clip(clipped + dither, lo, hi).tolist()
+        else:
+            rows = clipped.tolist()
         answers: list[Answer] = []
         blend_n = POLICY.blend_samples
         for i, (node, rec, skipped) in enumerate(items):
@@ -583,21 +605,25 @@ class Fleet:
                 continue
             values = rows[i]
             if node.blending:
-                # Both ends are inside the limits, so every blend of them is too.
+                # Both ends are inside the limits, so every blend of them is too; the
+                # dither goes on top of the blend, as SwitchingController adds it.
                 pid_u = node.pid.update(node.reference, rec.y, node.elapsed(rec.k))
                 done = node.blend_done + 1
                 values = [
                     w * v + (1.0 - w) * pid_u
                     for w, v in zip(
                         (min(1.0, (done + j) / blend_n) for j in range(len(values))),
-                        values,
+                        clipped[i].tolist(),
                         strict=True,
                     )
                 ]
+                if dither is not None:
+                    values = np.clip(np.array(values) + dither[i], lo[i], hi[i]).tolist()
                 node.blend_done = done
                 node.blending = done < blend_n
             fixed = committed[i]
             if fixed:
+                # Committed inputs go back exactly as sent (their dither is already in them).
                 values[: len(fixed)] = fixed
             answers.append(self._sent(node, rec, Mode.DDPC, tuple(values), skipped))
         return answers

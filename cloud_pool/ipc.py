@@ -55,7 +55,7 @@ from common.protocol import MAX_HORIZON, Mode
 _U32 = struct.Struct("!I")
 _SAMPLE = struct.Struct("!BIQQddqQ")
 _CONFIGURE_HEAD = struct.Struct("!BI")
-_PARAMS = struct.Struct("!QHIddBddddddddB")
+_PARAMS = struct.Struct("!QHIddBdddddddddB")
 _CONFIGURE_TAIL = struct.Struct("!BI")
 _HISTORY_ROW = struct.Struct("!Qdd")
 _SET_REFERENCE = struct.Struct("!BId")
@@ -122,7 +122,8 @@ class NodeParams:
     u_min: float
     u_max: float
     reference: float
-    dither: float
+    dither: float  # PRBS amplitude during the PID bootstrap (rad)
+    ddpc_dither: float  # PRBS amplitude during DDPC (rad)
     auto_switch: bool  # False after an operator's set-mode pid
 
     @classmethod
@@ -143,6 +144,7 @@ class NodeParams:
             u_max=node.u_max_rad,
             reference=node.reference_m,
             dither=node.dither_rad,
+            ddpc_dither=node.ddpc_dither_rad,
             auto_switch=auto_switch,
         )
 
@@ -167,6 +169,7 @@ class NodeParams:
             self.u_max,
             self.reference,
             self.dither,
+            self.ddpc_dither,
             int(self.auto_switch),
         )
 
@@ -187,16 +190,17 @@ class NodeParams:
             u_max,
             r,
             dither,
+            ddpc_dither,
             auto,
         ) = _PARAMS.unpack_from(raw, offset)
-        floats = (lam, mu, kp, ki, kd, fn, u_min, u_max, r, dither)
+        floats = (lam, mu, kp, ki, kd, fn, u_min, u_max, r, dither, ddpc_dither)
         if not all(math.isfinite(v) for v in floats) or not 1 <= horizon <= MAX_HORIZON:
             raise IpcError("CONFIGURE holds a non-finite value or a bad horizon")
         if period == 0 or columns == 0 or aware > 1 or auto > 1 or not u_min < u_max:
             raise IpcError("CONFIGURE holds an out-of-range parameter")
         return cls(
             period, horizon, columns, lam, mu, bool(aware), kp, ki, kd, fn, u_min, u_max, r, dither,
-            bool(auto),
+            ddpc_dither, bool(auto),
         )  # fmt: skip
 
 

@@ -59,7 +59,7 @@ from cloud_pool.ddpc import (
     DdpcController,
     ExcitationReport,
 )
-from cloud_pool.hankel import FloatArray
+from cloud_pool.hankel import FloatArray, IndexArray
 from common.defaults import (
     DDPC_MIN_INNOVATION,
     DDPC_RIDGE,
@@ -88,6 +88,11 @@ def _prbs15() -> tuple[float, ...]:
     return tuple(out)
 
 
+@functools.cache
+def _prbs15_array() -> FloatArray:
+    return np.array(_prbs15())
+
+
 def prbs(tick: int, seed: int, channel: int = 0) -> float:
     """PRBS-15 value (+-1) for an absolute tick, so every sequence agrees about a tick's dither.
 
@@ -97,6 +102,18 @@ def prbs(tick: int, seed: int, channel: int = 0) -> float:
     """
     table = _prbs15()
     return table[(tick + seed * 7919 + channel * _CHANNEL_SHIFT) % PRBS_PERIOD]
+
+
+def prbs_rows(first_tick: IndexArray, seed: IndexArray, length: int) -> FloatArray:
+    """:func:`prbs` (channel 0) of ticks ``first_tick[b] + i``, ``i < length``, one row per ``b``.
+
+    The batched form, for many plants at once; element ``[b, i]`` equals
+    ``prbs(first_tick[b] + i, seed[b])``.
+    """
+    phase = (first_tick + seed * 7919) % PRBS_PERIOD
+    ticks = (phase[:, None] + np.arange(length)[None, :]) % PRBS_PERIOD
+    rows: FloatArray = _prbs15_array()[ticks]
+    return rows
 
 
 @dataclass(frozen=True, slots=True)

@@ -626,7 +626,11 @@ class FallbackConfig:
     )
     reference_m: float = field(
         default=defaults.REFERENCE_M,
-        metadata=_meta(_REFERENCE, "Ball position the fallback holds (m)."),
+        metadata=_meta(
+            _REFERENCE,
+            "Ball position the fallback holds (m) until the first control sequence brings "
+            "the cloud's reference.",
+        ),
     )
 
     def params(self, limits: ActuatorLimits) -> PidParams:
@@ -867,11 +871,19 @@ class NodeConfig:
         metadata=_meta(_REFERENCE, "Reference r for the ball position (m)."),
     )
     dither_rad: float = field(
-        default=0.0,
+        default=defaults.BOOTSTRAP_DITHER_RAD,
         metadata=_meta(
             _Float(0.0, math.pi, text="number in [0, π]"),
             "Amplitude of the excitation added during PID bootstrap (rad); "
             "below half of u_max_rad − u_min_rad.",
+        ),
+    )
+    ddpc_dither_rad: float = field(
+        default=defaults.DDPC_DITHER_RAD,
+        metadata=_meta(
+            _Float(0.0, math.pi, text="number in [0, π]"),
+            "Amplitude of the excitation added during DDPC (rad), so the sliding window "
+            "stays exciting at rest; below half of u_max_rad − u_min_rad.",
         ),
     )
 
@@ -900,12 +912,14 @@ class NodeConfig:
                 "([Wp; Uf] has 3N rows and needs at least as many columns)",
             )
         yield from _check_order("u_min_rad", self.u_min_rad, "u_max_rad", self.u_max_rad)
-        if self.dither_rad >= (self.u_max_rad - self.u_min_rad) / 2:
-            yield (
-                "dither_rad",
-                f"got {self.dither_rad:g}; allowed: below half the input range "
-                f"(u_max_rad − u_min_rad) / 2 = {(self.u_max_rad - self.u_min_rad) / 2:g}",
-            )
+        for name in ("dither_rad", "ddpc_dither_rad"):
+            amplitude = getattr(self, name)
+            if amplitude >= (self.u_max_rad - self.u_min_rad) / 2:
+                yield (
+                    name,
+                    f"got {amplitude:g}; allowed: below half the input range "
+                    f"(u_max_rad − u_min_rad) / 2 = {(self.u_max_rad - self.u_min_rad) / 2:g}",
+                )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -57,6 +57,13 @@ DDPC_REFRESH_EVERY: Final = 500
 #: Least excitation of Uf beyond Wp (relative to sigma_max(Z)) before switching to DDPC.
 DDPC_MIN_INNOVATION: Final = 1e-3
 
+#: PRBS dither added by the cloud to the input (rad), during the PID bootstrap and during
+#: DDPC. The paper has neither (0: off). A closed loop at rest slowly loses the excitation
+#: that determines Lu: on the ball-beam 0.005-0.01 rad keeps a DDPC step from starting the
+#: wrong way after seconds at rest (docs/demo.md).
+BOOTSTRAP_DITHER_RAD: Final = 0.0
+DDPC_DITHER_RAD: Final = 0.0
+
 #: Bootstrap PID of the paper's experiment (parallel form).
 PID_KP: Final = 9.0
 PID_KI: Final = 3.0

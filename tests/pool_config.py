@@ -38,6 +38,7 @@ NODE_PARAMS = NodeParams(
     u_max=0.8,
     reference=0.2,
     dither=0.01,
+    ddpc_dither=0.0,
     auto_switch=True,
 )
 

@@ -62,9 +62,11 @@ def _fleet(*ids: int, params: NodeParams = PARAMS) -> Fleet:
     return f
 
 
-def test_matches_switching_controller() -> None:
+@pytest.mark.parametrize("ddpc_dither", [0.0, 0.005])
+def test_matches_switching_controller(ddpc_dither: float) -> None:
     ids = [0, 1, 2]
-    fleet = _fleet(*ids)
+    params = dataclasses.replace(PARAMS, ddpc_dither=ddpc_dither)
+    fleet = _fleet(*ids, params=params)
     oracles = {
         i: SwitchingController(
             SwitchingParams(
@@ -72,7 +74,8 @@ def test_matches_switching_controller() -> None:
                 n_columns=PARAMS.columns,
                 lam=PARAMS.lam,
                 pid=(PidParams(9.0, 3.0, 7.5, 10.0, -0.8, 0.8),),
-                bootstrap_dither=PARAMS.dither,
+                bootstrap_dither=params.dither,
+                ddpc_dither=params.ddpc_dither,
                 dither_seed=i,
             ),
             reference=0.2 + 0.01 * i,
@@ -251,8 +254,10 @@ def test_a_failing_node_does_not_take_its_batch_down(monkeypatch: pytest.MonkeyP
     assert fleet_module.Fleet.collected(loop.fleet, 2) == 0
 
 
-def test_delay_aware_repeats_committed_inputs() -> None:
-    params = dataclasses.replace(PARAMS, delay_aware=True)
+@pytest.mark.parametrize("ddpc_dither", [0.0, 0.01])
+def test_delay_aware_repeats_committed_inputs(ddpc_dither: float) -> None:
+    # Committed inputs go back as sent: the dither in them is not added a second time.
+    params = dataclasses.replace(PARAMS, delay_aware=True, ddpc_dither=ddpc_dither)
     f = Fleet()
     f.configure([Configure(1, params, Mode.PID, ())])
     loop = Loop(f, [1])

@@ -39,7 +39,8 @@ u32 = st.integers(0, 2**32 - 1)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 modes = st.sampled_from([Mode.PID, Mode.DDPC])
 
-PARAMS = NODE_PARAMS
+# Every float distinct, so a round trip that swapped two fields would show.
+PARAMS = dataclasses.replace(NODE_PARAMS, ddpc_dither=0.005)
 
 samples = st.builds(SampleRecord, u32, u64, u64, finite, finite, st.integers(-1, 2**63 - 1), u64)
 history = st.lists(st.builds(HistoryRow, u64, finite, finite), max_size=30).map(tuple)
