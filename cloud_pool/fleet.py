@@ -24,8 +24,11 @@ Two more things a pool needs that a single controller does not:
   on PID for ``2N + j`` samples. Instead, if it was in DDPC, the predictor ``(Lw, Lu)`` of
   its last full window is kept while a fresh window fills: after ``N`` new samples (a new
   past vector ``w_p``) the node is controlled by DDPC again on the kept predictor, and once
-  the window is full it continues on the live one. ``silent_node_retention_s`` in the
-  front bounds how long a silent node's data are kept for this.
+  the window is full it continues on the live one. The PID bridging those ``N`` samples
+  takes over with the plant's velocity across the gap
+  (:func:`~cloud_pool.switching.take_over`), as the bootstrap PID does after a restart.
+  ``silent_node_retention_s`` in the front bounds how long a silent node's data are kept
+  for this.
 * **Restore.** :meth:`Fleet.configure` can rebuild a node from a history of samples (the
   front's copy after a worker crash, or after a parameter change that moves the node to
   another batch): the window is refilled and, if it is full and the node was in DDPC, the
@@ -56,7 +59,7 @@ from cloud_pool.ipc import (
     NodeParams,
     SampleRecord,
 )
-from cloud_pool.switching import SwitchingParams, prbs, prbs_rows
+from cloud_pool.switching import SwitchingParams, prbs, prbs_rows, take_over
 from common.pid import Pid, PidParams
 from common.protocol import Mode
 
@@ -398,9 +401,11 @@ class Fleet:
                     # predictor to resume DDPC on once N new samples exist.
                     rows.clear()
                     frozen = node.frozen if node.frozen is not None else self._predictor(node)
+                    y_before = node.last_y
                     self._reset(node)
                     node.frozen = frozen
-                    node.pid.track(rec.u, node.reference, rec.y)
+                    take_over(node.pid, node.reference, y_before, (rec.u, rec.y),
+                              missing + 1, node.dt)  # fmt: skip
                     kind = EventKind.GAP_RESTART if frozen is None else EventKind.GAP_RESUME
                     events.append(Event(node.node_id, rec.k, kind, Mode.PID, float(missing)))
             rows.append((rec.u, rec.y))

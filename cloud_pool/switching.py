@@ -38,7 +38,8 @@ Lost samples. The window must hold consecutive samples. A gap of up to ``max_gap
 is filled: the missing inputs are the ones this controller had sent for those ticks (what the
 edge applies while it walks along the newest sequence), the missing outputs are interpolated
 linearly between the neighbours. A longer gap restarts the bootstrap (the data no longer
-describe one trajectory) with the PID taking over bumplessly from the last applied input.
+describe one trajectory) with the PID taking over bumplessly from the last applied input,
+its derivative run across the gap (:func:`take_over`).
 
 PID per channel. For ``m = p > 1`` (a MIMO plant) the bootstrap is decentralised: input ``i``
 is driven by a PID on output ``i``, with ``pid[i]``'s gains and limits; the limits are also
@@ -102,6 +103,24 @@ def prbs(tick: int, seed: int, channel: int = 0) -> float:
     """
     table = _prbs15()
     return table[(tick + seed * 7919 + channel * _CHANNEL_SHIFT) % PRBS_PERIOD]
+
+
+def take_over(
+    pid: Pid, r: float, y_before: float, now: tuple[float, float], ticks: int, ts: float
+) -> None:
+    """Hand the plant to ``pid`` after a gap in the data: bumpless, velocity included.
+
+    ``now = (u, y)`` is the first sample after the gap, ``y_before`` the last one before
+    it, ``ticks`` periods ``ts`` earlier. The PID tracks ``u`` from ``y_before`` to the
+    tick before ``now`` (``y`` interpolated there), so its derivative filter holds the
+    output's velocity; the caller's :meth:`~common.pid.Pid.update` at ``now`` (``dt =
+    ts``) then answers as a PID in charge since that tick would. Restarted at zero
+    instead, the derivative would build up to ``-Kd dy/dt`` within a few samples and, in
+    a transient (a gap in the middle of a step), brake the plant into an input limit.
+    """
+    u, y = now
+    pid.track(u, r, y_before)
+    pid.track(u, r, y_before + (y - y_before) * (ticks - 1) / ticks, (ticks - 1) * ts)
 
 
 def prbs_rows(first_tick: IndexArray, seed: IndexArray, length: int) -> FloatArray:
@@ -504,7 +523,10 @@ class SwitchingController:
         # Time since the previous sample, for the PIDs (more than Ts after a filled gap).
         dt = self._p.sample_period * (1 if self._last_k is None else k - self._last_k)
         if self._last_k is not None and k > self._last_k + 1:
-            events.append(self._fill_gap(k, uu, yy))
+            gap = self._fill_gap(k, uu, yy)
+            events.append(gap)
+            if not gap.filled:
+                dt = self._p.sample_period  # take_over tracked up to the tick before k
         self._ddpc.push(uu, yy)
         self._last_k = k
         self._last_y = yy
@@ -592,9 +614,11 @@ class SwitchingController:
         if missing > self._p.max_gap:
             # Too long to describe one trajectory: collect a fresh window. The PIDs take
             # over from the input just applied, bumplessly.
+            y_before = self._last_y
             self._restart()
-            for pid, uk, r, yk in zip(self._pids, u, self._r, y, strict=True):
-                pid.track(float(uk), r, float(yk))
+            ts = self._p.sample_period
+            for pid, uk, r, yk, yb in zip(self._pids, u, self._r, y, y_before, strict=True):
+                take_over(pid, r, float(yb), (float(uk), float(yk)), missing + 1, ts)
             return SampleGap(first, last, filled=False)
         y_prev = self._last_y
         for i in range(missing):

@@ -319,11 +319,13 @@ def test_long_gaps_restart_the_bootstrap_bumplessly() -> None:
     controller = SwitchingController(SMALL)
     _excite(controller, 30)
     assert controller.mode is Mode.DDPC
-    out = controller.step(40, (0.25,), (0.2,))
+    assert isinstance(controller.step(30, (0.25,), (0.2,)), ControlOutput)
+    out = controller.step(41, (0.25,), (0.2,))
     assert isinstance(out, ControlOutput)
-    assert out.events == (SampleGap(first=30, last=39, filled=False),)
+    assert out.events == (SampleGap(first=31, last=40, filled=False),)
     assert out.mode is Mode.PID and controller.status.samples == 1
-    # The PID took over from the applied input: at the reference, its answer is that input.
+    # The PID took over from the applied input: at the reference and at rest (y as before
+    # the gap), its answer is that input.
     assert out.sequence[0][0] == pytest.approx(0.25)
 
 
