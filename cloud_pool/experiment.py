@@ -581,7 +581,7 @@ def _verdict_lines(collected: Collected, profiles: Sequence[str], seeds: int) ->
         cv_pid, _ = _variation(out, profiles, ["pid"])
         if wrong_d and wrong_p and cv_d and cv_pid:
             lines.append(
-                "- **How repeatable a DDPC step is** (what most separates DDPC from PID here). "
+                "- **How repeatable a DDPC step is.** "
                 f"After the reference change the ball first moved the wrong way by "
                 f"{cell(spread(wrong_d), 1e3, 1)} mm under DDPC (largest {max(wrong_d) * 1e3:.0f} "
                 f"mm), {cell(spread(wrong_p), 1e3, 1)} mm under PID. Between seeds the step IAE "
@@ -589,8 +589,8 @@ def _verdict_lines(collected: Collected, profiles: Sequence[str], seeds: int) ->
                 f"(sd / mean; median {cv_p * 100:.0f} %), the PID's by at most "
                 f"{max(cv_pid) * 100:.0f} %. The pool keeps a {DDPC_DITHER_RAD:g} rad PRBS "
                 "dither on during DDPC so that the 2.8 s Hankel window stays exciting at rest "
-                "(without it an earlier run started 24 of 48 DDPC steps the wrong way); the "
-                "paper's figures show no wrong-way start."
+                "(`ddpc_dither_rad`; the paper has none); the paper's figures show no "
+                "wrong-way start."
             )
         # The blackout falls inside the outage profile's step window: leave it out.
         rest = [

@@ -167,6 +167,23 @@ def test_hello_sample_control_round_trip(tmp_path: Path) -> None:
     assert st["mapped"] == str(rig.tuples[1]) and st["internal"] == "192.168.1.2:5000"
 
 
+def test_controls_carry_the_reference_in_force(tmp_path: Path) -> None:
+    # The edge's fallback holds the reference of the newest CONTROL: it must follow
+    # set-reference, not stay at the configured one.
+    rig = Rig(tmp_path, [1])
+    rig.edge(1)
+    rig.cycle()
+    configured = rig.config.nodes[0].reference_m
+    for k, r in enumerate((None, configured + 0.05)):
+        if r is not None:
+            rig.front.set_reference(1, r)
+        rig.sample(1, k)
+        rig.cycle()
+        rig.now += 20 * MS - MS
+    controls = [e.control for e in rig.received[1] if isinstance(e, ControlReceived)]
+    assert [c.reference for c in controls] == [configured, configured + 0.05]
+
+
 def test_an_answer_held_longer_than_ts_is_sent_marked_late(tmp_path: Path) -> None:
     rig = Rig(tmp_path, [1])
     rig.edge(1)
