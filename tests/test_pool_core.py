@@ -167,6 +167,23 @@ def test_hello_sample_control_round_trip(tmp_path: Path) -> None:
     assert st["mapped"] == str(rig.tuples[1]) and st["internal"] == "192.168.1.2:5000"
 
 
+def test_controls_carry_the_reference_in_force(tmp_path: Path) -> None:
+    # The edge's fallback holds the reference of the newest CONTROL: it must follow
+    # set-reference, not stay at the configured one.
+    rig = Rig(tmp_path, [1])
+    rig.edge(1)
+    rig.cycle()
+    configured = rig.config.nodes[0].reference_m
+    for k, r in enumerate((None, configured + 0.05)):
+        if r is not None:
+            rig.front.set_reference(1, r)
+        rig.sample(1, k)
+        rig.cycle()
+        rig.now += 20 * MS - MS
+    controls = [e.control for e in rig.received[1] if isinstance(e, ControlReceived)]
+    assert [c.reference for c in controls] == [configured, configured + 0.05]
+
+
 def test_an_answer_held_longer_than_ts_is_sent_marked_late(tmp_path: Path) -> None:
     rig = Rig(tmp_path, [1])
     rig.edge(1)
@@ -391,7 +408,7 @@ def test_telemetry_records_carry_the_fourth_stamp_from_the_next_sample() -> None
 
     for k in (1, 2, 3):
         tap.sample(7, sample(k), t_recv_ns=1000 * k + 100, reference=0.2)
-    control = Control(3, 3000, 3100, 3200, Mode.DDPC, False, (0.1,))
+    control = Control(3, 3000, 3100, 3200, Mode.DDPC, False, 0.2, (0.1,))
     tap.answer(7, 3, control, compute_ns=50)  # 1 and 2 were skipped by the worker
     assert [(r.k, r.skipped) for r in sink.records] == [(1, True), (2, True)]  # type: ignore[attr-defined]
     tap.sample(7, sample(4, answered=3, delay_us=5), t_recv_ns=4100, reference=0.2)
