@@ -34,6 +34,9 @@ per node-hour is extrapolated linearly from the measured run.
 ``record_build_us``
     Caller-thread time to build one :class:`~telemetry.records.ExchangeRecord`
     from ready values, µs (the pool pays it, not the sink).
+``record_from_messages_us``
+    The same with :meth:`~telemetry.records.ExchangeRecord.from_messages` from a
+    decoded ``Sample`` and ``Control``, as the pool builds them, µs.
 ``dropped``, ``logged``, ``batches``
     The sink's counters at the end.
 ``rrd_bytes``
@@ -54,7 +57,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from common.protocol import Mode, Source
+from common.protocol import Control, Mode, Sample, Source
 from telemetry.records import ExchangeRecord
 from telemetry.sink import SinkConfig, TelemetrySink
 
@@ -163,6 +166,18 @@ def _record_build_us(n: int = 20_000) -> float:
     return (time.thread_time() - t0) / n * 1e6
 
 
+def _record_from_messages_us(n: int = 20_000) -> float:
+    """Caller-thread time of ``ExchangeRecord.from_messages`` (what the pool calls)."""
+    sample = Sample(7, 123, 0.1, 0.2, 9_000, 2, 3, 40, 1_000, Mode.DDPC, Source.FRESH)
+    control = Control(7, 123, 456, 789, Mode.DDPC, False, tuple(0.1 * i for i in range(HORIZON)))
+    t0 = time.thread_time()
+    for k in range(n):
+        ExchangeRecord.from_messages(
+            1, sample, control, t_ns=k, r=0.2, t_cloud_recv_ns=k, compute_ns=300_000
+        )
+    return (time.thread_time() - t0) / n * 1e6
+
+
 @dataclass(frozen=True)
 class Figures:
     """The measured figures; the keys of ``--json`` (see the module docstring)."""
@@ -181,6 +196,7 @@ class Figures:
     meets_target: bool
     submit_us: float
     record_build_us: float
+    record_from_messages_us: float
     dropped: int
     logged: int
     batches: int
@@ -221,6 +237,7 @@ def measure(nodes: int, rate_hz: float, seconds: float, flush_interval_s: float 
         meets_target=cost / wall < TARGET_CORE_FRACTION,
         submit_us=round(submit_s / samples * 1e6, 3),
         record_build_us=round(_record_build_us(), 3),
+        record_from_messages_us=round(_record_from_messages_us(), 3),
         dropped=stats.dropped,
         logged=stats.logged,
         batches=stats.batches,
@@ -262,7 +279,10 @@ def main(argv: list[str] | None = None) -> int:
         f"  opening the sink (blueprint, threads): {fig.cpu_setup_s:.3f} s CPU, not counted above"
     )
     print(f"  submit() on the caller's thread: {fig.submit_us:.2f} us per record")
-    print(f"  building one ExchangeRecord: {fig.record_build_us:.2f} us (the pool's cost)")
+    print(
+        f"  building one ExchangeRecord: {fig.record_build_us:.2f} us from values, "
+        f"{fig.record_from_messages_us:.2f} us from the messages (the pool's cost)"
+    )
     print(f"  dropped {fig.dropped}, logged {fig.logged} records in {fig.batches} batches")
     print(
         f"  recording: {fig.rrd_bytes} bytes for this run, "

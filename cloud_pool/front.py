@@ -205,7 +205,7 @@ class TelemetryTap:
                 sent = rec.t_cloud_send_ns is not None
                 if k == sample.answered_k and sample.delay_us >= 0 and sent:
                     t3 = rec.t_edge_send_ns + sample.delay_us * 1000
-                    rec = dataclasses.replace(rec, t_edge_recv_ns=t3)
+                    rec = rec._replace(t_edge_recv_ns=t3)
                 self._sink.submit(rec)
         pending = self._pending.setdefault(node_id, OrderedDict())
         pending[sample.k] = (sample, t_recv_ns, reference)

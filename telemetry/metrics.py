@@ -7,6 +7,7 @@ is undefined, e.g. the rise time of a zero step).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,13 +113,14 @@ _NEVER_BEST = np.iinfo(np.int64).max
 
 
 class OffsetFilter:
-    """Vectorised :class:`common.delay.DelayEstimator` for batches of one node's exchanges.
+    """Vectorised :class:`common.delay.DelayEstimator`: one per node, for batches of many nodes.
 
-    Same figures exchange for exchange: the smoothed offset is the symmetric-path
-    offset of the exchange with the smallest network round trip among the last
-    ``window`` accepted ones (the newest on ties), and the uplink share is
-    clamped to ``[0, round_trip]``. The history of the last ``window - 1``
-    accepted exchanges is carried from one batch to the next.
+    Same figures exchange for exchange as one estimator per node: the smoothed
+    offset is the symmetric-path offset of the exchange with the smallest
+    network round trip among the node's last ``window`` accepted ones (the
+    newest on ties), and the uplink share is clamped to ``[0, round_trip]``.
+    Each node's last ``window - 1`` accepted exchanges are carried from one
+    batch to the next.
 
     Parameters
     ----------
@@ -130,39 +132,76 @@ class OffsetFilter:
         if window < 1:
             raise ValueError(f"window must be at least 1, got {window}")
         self.window = window
-        self._rtt = np.zeros(0, dtype=np.int64)
-        self._offset = np.zeros(0, dtype=np.int64)
+        # Per node, the round trips and offsets of its last window - 1 accepted
+        # exchanges, padded at the front with round trips that never win.
+        self._empty = (
+            np.full(window - 1, _NEVER_BEST, dtype=np.int64),
+            np.zeros(window - 1, dtype=np.int64),
+        )
+        self._history: dict[int, tuple[IntArray, IntArray]] = {}
 
-    def update(self, t0: IntArray, t1: IntArray, t2: IntArray, t3: IntArray) -> DelaySplit:
-        """Account a batch of exchanges, oldest first; the four stamps per exchange."""
+    def update(
+        self, nodes: IntArray, t0: IntArray, t1: IntArray, t2: IntArray, t3: IntArray
+    ) -> DelaySplit:
+        """Account a batch of exchanges: the node of each and its four stamps.
+
+        Parameters
+        ----------
+        nodes
+            Node of each exchange. Each node's exchanges are contiguous and
+            oldest first (sort by node, then sample index).
+        t0, t1, t2, t3
+            The stamps of each exchange.
+
+        Raises
+        ------
+        ValueError
+            If a node's exchanges are not contiguous.
+        """
         total = t3 - t0
         cloud = t2 - t1
         rtt = total - cloud
         valid = (total >= 0) & (cloud >= 0) & (rtt >= 0)
         offset = ((t1 - t0) + (t2 - t3)) // 2
-        n = int(valid.sum())
         up = np.zeros(t0.size, dtype=np.int64)
         est_all = np.zeros(t0.size, dtype=np.int64)
-        if n:
-            w = self.window
-            hist_rtt = np.concatenate([self._rtt, rtt[valid]])
-            hist_off = np.concatenate([self._offset, offset[valid]])
-            # Pad so every accepted exchange has a full window; padding never wins.
-            pad = max(0, w - 1 - self._rtt.size)
-            rtt_p = np.concatenate([np.full(pad, _NEVER_BEST, dtype=np.int64), hist_rtt])
-            off_p = np.concatenate([np.zeros(pad, dtype=np.int64), hist_off])
-            windows = np.lib.stride_tricks.sliding_window_view(rtt_p, w)[-n:]
-            # argmin over the reversed window picks the newest of equal minima.
-            best = w - 1 - np.argmin(windows[:, ::-1], axis=1)
-            rows = np.arange(rtt_p.size - n, rtt_p.size) - (w - 1)
-            est = off_p[rows + best]
-            up_v = np.clip((t1 - t0)[valid] - est, 0, rtt[valid])
-            up[valid] = up_v
-            est_all[valid] = est
-            self._rtt = hist_rtt[-(w - 1) :] if w > 1 else hist_rtt[:0]
-            self._offset = hist_off[-(w - 1) :] if w > 1 else hist_off[:0]
+        accepted = np.flatnonzero(valid)
+        if accepted.size:
+            est_all[accepted] = est = self._estimates(
+                nodes[accepted], rtt[accepted], offset[accepted]
+            )
+            up[accepted] = np.clip((t1 - t0)[accepted] - est, 0, rtt[accepted])
         down = np.where(valid, rtt - up, 0)
         return DelaySplit(up, down, est_all, valid)
+
+    def _estimates(self, nodes: IntArray, rtt: IntArray, offset: IntArray) -> IntArray:
+        """The smoothed offset of each accepted exchange; carries each node's history."""
+        h = self.window - 1
+        bounds = [0, *(np.flatnonzero(np.diff(nodes)) + 1).tolist(), nodes.size]
+        segments = [(int(nodes[a]), a, b) for a, b in itertools.pairwise(bounds)]
+        if len({node for node, _, _ in segments}) != len(segments):
+            raise ValueError("each node's exchanges must be contiguous")
+        # One array of all nodes: each node's history, then its new exchanges. The
+        # window ending at accepted exchange i (of segment j) starts at i + h * j.
+        rtt_parts: list[IntArray] = []
+        off_parts: list[IntArray] = []
+        for node, a, b in segments:
+            hist_rtt, hist_off = self._history.get(node, self._empty)
+            rtt_parts += (hist_rtt, rtt[a:b])
+            off_parts += (hist_off, offset[a:b])
+        all_rtt = np.concatenate(rtt_parts)
+        all_off = np.concatenate(off_parts)
+        lengths = np.diff(bounds)
+        starts = np.arange(nodes.size) + h * np.repeat(np.arange(len(segments)), lengths)
+        # The window ending at exchange p is, reversed, the one starting at L - 1 - p in
+        # the reversed array: its first minimum is the newest of the window's equal minima.
+        newest_first = np.lib.stride_tricks.sliding_window_view(all_rtt[::-1].copy(), h + 1)
+        best = h - np.argmin(newest_first[all_rtt.size - 1 - h - starts], axis=1)
+        for j, (node, _, b) in enumerate(segments):
+            end = h * (j + 1) + b  # one past the node's newest exchange
+            self._history[node] = (all_rtt[end - h : end].copy(), all_off[end - h : end].copy())
+        estimates: IntArray = all_off[starts + best]
+        return estimates
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,10 +2,12 @@
 
 Data flow::
 
-    submit(record)  ──▶ bounded deque (drop oldest, counted)            [caller's thread, ~1 µs]
-    logger thread   ──▶ every flush interval: drain, group per node,
-                        build one Rerun chunk per entity (send_columns
-                        layout: scalars as columns, ``k`` and ``time``)
+    submit(record)  ──▶ bounded deque (drop oldest, counted)         [caller's thread, ~0.5 µs]
+    logger thread   ──▶ every 0.1 s: drain, exchanges into numpy columns;
+                        every flush interval: sort by node and k, derive
+                        delays and changes for the whole batch, build one
+                        Rerun chunk per entity per node from slices of
+                        batch-wide Arrow arrays (``k`` and ``time`` timelines)
     output threads  ──▶ one RecordingStream per sink (.rrd file, gRPC
                         client, gRPC server), each fed through its own
                         bounded queue of batches (drop oldest, counted)
@@ -13,8 +15,12 @@ Data flow::
 Why threads and not a process: a record crosses a thread boundary for the
 price of a deque append, while a process boundary would cost a pickle and a
 pipe write per record, several times the whole telemetry budget. The logger's
-Python work holds the GIL for a few µs per record; Rerun's encoding and I/O
-run in Rust threads outside it.
+Python work holds the GIL for about 4 µs per record, in bursts; Rerun's
+encoding and I/O run in Rust threads outside it. Where the rest of the cost
+goes (``benchmarks/telemetry_cost.py``, 100 nodes at 50 Hz): about 1 µs per
+record to turn the records into columns, 1–2 µs in Rerun's Python and Rust
+work per chunk (about seven chunks per node per batch), 3 µs in Rerun's
+encoding and file writing.
 
 Why one stream and thread per output: Rerun blocks the sending thread once an
 unreachable gRPC endpoint's buffer fills (rerun-io/rerun#12620), and a stream
@@ -43,13 +49,14 @@ import time
 import uuid
 import weakref
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import Chunk
@@ -70,7 +77,6 @@ from telemetry.records import (
 
 log = logging.getLogger(__name__)
 
-_State = TypeVar("_State", Mode, Source)
 _Key = TypeVar("_Key", str, int)
 
 #: Rerun application id of every DPCCS recording.
@@ -84,6 +90,11 @@ DEFAULT_CAPACITY = 65_536
 #: (benchmarks/telemetry_cost.py).
 ADAPTIVE_INTERVAL_S = (0.5, 2.0)
 ADAPTIVE_S_PER_NODE = 0.02
+#: How often the logger takes the queued records and turns exchanges into numpy
+#: columns, between batches. Records that die this young never reach the garbage
+#: collector's oldest generation: 2 s of 100 nodes' records waiting in the queue
+#: cost a full collection every few seconds, a fifth of telemetry's CPU.
+DRAIN_INTERVAL_S = 0.1
 #: Batches an output may hold while its stream is blocked.
 OUTPUT_BACKLOG = 64
 #: After each batch, how long a gRPC client output waits for Rerun to confirm that
@@ -100,6 +111,7 @@ OFFSET_DEADBAND_NS = 100_000
 
 _NS_PER_MS = 1e6
 _SCALARS = rr.Scalars.descriptor_scalars()
+_STATE = rr.StateChange.descriptor_state()
 
 # Live sinks, so that a fork can disarm the copies the child inherits.
 _LIVE_SINKS: weakref.WeakSet[TelemetrySink] = weakref.WeakSet()
@@ -448,96 +460,128 @@ class _Output:
 
 
 class _NodeState:
-    """What the logger remembers about a node between batches."""
+    """What the logger remembers about a node between batches (``-1``: nothing yet)."""
 
-    __slots__ = ("horizon", "losses", "mode", "offset", "offsets", "source", "styled")
+    __slots__ = ("horizon", "losses", "mode", "offset", "source", "styled")
 
     def __init__(self) -> None:
-        self.offsets = OffsetFilter(OFFSET_FILTER_WINDOW)
         self.offset: int | None = None  # last logged clock offset estimate
-        self.mode: Mode | None = None
-        self.source: Source | None = None
-        self.losses: int | None = None
+        self.mode = -1  # last logged values, as ints
+        self.source = -1
+        self.losses = -1
         self.styled = False
         self.horizon = -1  # length of u_f named in the legend
 
 
-_EXCHANGE_FIELDS = (
-    "node_id",
-    "k",
-    "t_ns",
-    "y",
-    "r",
-    "u",
-    "mode",
-    "source",
-    "u_f",
-    "t_edge_send_ns",
-    "t_cloud_recv_ns",
-    "t_cloud_send_ns",
-    "t_edge_recv_ns",
-    "compute_ns",
-    "delay_ns",
-    "applied_index",
-    "losses",
-    "jitter_ns",
-    "serial_rtt_ns",
-    "skipped",
-    "late",
+_MODE_NAMES = np.array([m.name for m in Mode])
+_SOURCE_NAMES = np.array([s.name for s in Source])
+
+
+#: Fields of :class:`ExchangeRecord` by how they become columns; the rest, ``u_f``
+#: apart, are integers (enums included).
+_FLOAT_FIELDS = ("y", "r", "u")
+_FLAG_FIELDS = ("skipped", "late")
+_OPTIONAL_FIELDS = ("t_cloud_send_ns", "t_edge_recv_ns", "compute_ns", "delay_ns", "serial_rtt_ns")
+_INT_FIELDS = tuple(
+    name
+    for name in ExchangeRecord._fields
+    if name not in (*_FLOAT_FIELDS, *_FLAG_FIELDS, *_OPTIONAL_FIELDS, "u_f")
 )
-_exchange_fields = operator.attrgetter(*_EXCHANGE_FIELDS)
+_PRESENT = "?"  # suffix of an optional field's presence mask
+_U_F_LENGTH = "u_f#"  # name of the column of u_f lengths; "u_f" holds them all, end to end
+
+_Columns = dict[str, npt.NDArray[Any]]
 
 
-class _ExchangeArrays:
-    """A batch of exchange records as arrays, sorted by node then ``k``.
+def _exchange_columns(recs: list[ExchangeRecord]) -> _Columns:
+    """Exchange records as numpy columns in arrival order, named after the fields.
+
+    The logger does this every :data:`DRAIN_INTERVAL_S`, long before it logs
+    the batch, so that the records die young.
+    """
+    raw = dict(zip(ExchangeRecord._fields, zip(*recs, strict=True), strict=True))
+    n = len(recs)
+    cols: _Columns = {name: np.fromiter(raw[name], dtype=np.int64, count=n) for name in _INT_FIELDS}
+    for name, kind in (("mode", Mode), ("source", Source)):
+        if not set(np.unique(cols[name]).tolist()) <= set(kind):
+            raise ValueError(f"{name} out of range")
+    cols.update((name, np.array(raw[name], dtype=np.float64)) for name in _FLOAT_FIELDS)
+    cols.update((name, np.array(raw[name], dtype=np.bool_)) for name in _FLAG_FIELDS)
+    for name in _OPTIONAL_FIELDS:
+        cols[name], cols[name + _PRESENT] = _optional_int(raw[name])
+    u_f: tuple[tuple[float, ...], ...] = raw["u_f"]
+    lengths = np.fromiter(map(len, u_f), dtype=np.int64, count=n)
+    cols[_U_F_LENGTH] = lengths
+    cols["u_f"] = np.fromiter(
+        itertools.chain.from_iterable(u_f), dtype=np.float64, count=int(lengths.sum())
+    )
+    return cols
+
+
+@dataclass(slots=True)
+class _Pending:
+    """What the logger took from the queue and has not logged yet."""
+
+    records: int = 0
+    exchanges: list[_Columns] = field(default_factory=list)
+    switches: dict[int, list[ModeSwitch]] = field(default_factory=dict)
+    binds: dict[int, list[BindEvent]] = field(default_factory=dict)
+    pool: list[PoolStats] = field(default_factory=list)
+
+
+class _ExchangeBatch:
+    """A batch of exchanges as numpy columns, sorted by node then ``k``.
 
     Everything that needs no per-node history is computed here once for the
-    whole batch (numpy's per-call overhead dominates on one node's few dozen
-    rows); :meth:`TelemetrySink._node_chunks` slices it per node.
+    whole batch: numpy's per-call cost dominates on one node's few dozen rows.
+
+    Parameters
+    ----------
+    blocks
+        Columns of the batch's exchanges (:func:`_exchange_columns`), oldest first.
+    sample_period_ns
+        The loop's Ts, for ``tau``.
     """
 
-    def __init__(self, recs: list[ExchangeRecord], sample_period_ns: int) -> None:
-        raw = dict(
-            zip(_EXCHANGE_FIELDS, zip(*map(_exchange_fields, recs), strict=True), strict=True)
-        )
-        n = len(recs)
-        node = np.array(raw["node_id"], dtype=np.int64)
-        k = np.array(raw["k"], dtype=np.int64)
-        order = np.lexsort((k, node))
+    def __init__(self, blocks: list[_Columns], sample_period_ns: int) -> None:
+        raw = blocks[0]
+        if len(blocks) > 1:
+            raw = {name: np.concatenate([b[name] for b in blocks]) for name in raw}
+        node = raw["node_id"]
+        n = node.size
+        order = np.lexsort((raw["k"], node))
 
-        def ints(name: str) -> npt.NDArray[np.int64]:
-            return np.array(raw[name], dtype=np.int64)[order]
-
-        def floats(name: str) -> npt.NDArray[np.float64]:
-            return np.array(raw[name], dtype=np.float64)[order]
+        def ordered(name: str) -> npt.NDArray[Any]:
+            return raw[name][order]
 
         def optional(name: str) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
-            values, present = _optional_int(raw[name])
-            return values[order], present[order]
+            return ordered(name), ordered(name + _PRESENT)
 
         self.node = node[order]
-        self.k = k[order]
-        self.t_ns = ints("t_ns")
-        self.mode, self.source = ints("mode"), ints("source")
-        self.losses = ints("losses")
-        self.skipped = np.array(raw["skipped"], dtype=np.bool_)[order]
-        self.late = np.array(raw["late"], dtype=np.bool_)[order]
+        self.k = ordered("k")
+        self.t_ns = ordered("t_ns")
+        self.mode, self.source = ordered("mode"), ordered("source")
+        self.losses = ordered("losses")
+        self.skipped, self.late = ordered("skipped"), ordered("late")
+        starts = np.flatnonzero(np.diff(self.node)) + 1
+        #: Row bounds of each node: node ``node_ids[j]`` has rows ``bounds[j]:bounds[j + 1]``.
+        self.bounds = np.array([0, *starts.tolist(), n], dtype=np.int64)
+        self.node_ids: list[int] = self.node[self.bounds[:-1]].tolist()
 
-        self.output = np.stack([floats("y"), floats("r")], axis=1)
+        self.output = np.stack([ordered("y"), ordered("r")], axis=1)
 
-        u_f: tuple[tuple[float, ...], ...] = raw["u_f"]
-        self.uf_len = np.fromiter(map(len, u_f), dtype=np.int64, count=n)[order]
-        width = int(self.uf_len.max())
-        self.input = np.full((n, 1 + width), np.nan)
-        self.input[:, 0] = floats("u")
-        if (self.uf_len == width).all():  # every sample answered with the same horizon
-            self.input[:, 1:] = np.array(u_f, dtype=np.float64).reshape(n, width)[order]
-        else:
-            for row, i in enumerate(order):
-                self.input[row, 1 : 1 + len(u_f[i])] = u_f[i]
+        # u and u_f, NaN-padded to the batch's longest u_f; each node's chunk is cut to
+        # its own longest (``horizon``).
+        lengths = raw[_U_F_LENGTH]
+        width = int(lengths.max())
+        padded = np.full((n, 1 + width), np.nan)
+        padded[:, 0] = raw["u"]
+        padded[:, 1:][np.arange(width) < lengths[:, None]] = raw["u_f"]
+        self.input = padded[order]
+        self.horizon: list[int] = np.maximum.reduceat(lengths[order], self.bounds[:-1]).tolist()
 
         # Stamps for the uplink/downlink split, which needs each node's history.
-        self.t0, self.t1 = ints("t_edge_send_ns"), ints("t_cloud_recv_ns")
+        self.t0, self.t1 = ordered("t_edge_send_ns"), ordered("t_cloud_recv_ns")
         self.t2, answered = optional("t_cloud_send_ns")
         self.t3, has_t3 = optional("t_edge_recv_ns")
         self.stamped = answered & has_t3
@@ -548,7 +592,7 @@ class _ExchangeArrays:
         self.delay[fresh, 0] = _ms(delay[fresh])
         self.delay[answered, 2] = _ms(self.t2[answered] - self.t1[answered])
 
-        applied = ints("applied_index")
+        applied = ordered("applied_index")
         self.tau = np.full((n, 2), np.nan)  # tau, applied_index
         self.tau[fresh, 0] = delay_units(delay[fresh], sample_period_ns)
         self.tau[:, 1] = np.where(applied >= 0, applied, np.nan)
@@ -556,28 +600,35 @@ class _ExchangeArrays:
         rtt, has_rtt = optional("serial_rtt_ns")
         compute, has_compute = optional("compute_ns")
         self.timing = np.empty((n, 3))  # jitter, serial_rtt, compute
-        self.timing[:, 0] = _ms(ints("jitter_ns"))
+        self.timing[:, 0] = _ms(ordered("jitter_ns"))
         self.timing[:, 1] = np.where(has_rtt, _ms(rtt), np.nan)
         self.timing[:, 2] = np.where(has_compute, _ms(compute), np.nan)
 
-        # Change flags within the batch; each node's first row is compared by the caller.
-        self.mode_changed = _changed(self.mode)
-        self.source_changed = _changed(self.source)
-        self.losses_changed = _changed(self.losses)
+    def input_lists(self) -> pa.Array:
+        """``input`` as Arrow lists: each node's rows cut to ``1 + horizon`` values."""
+        width = self.input.shape[1]
+        if all(1 + h == width for h in self.horizon):
+            return _lists(pa.array(self.input.reshape(-1)), width)
+        spans = itertools.pairwise(self.bounds.tolist())
+        pieces = [
+            self.input[a:b, : 1 + h].reshape(-1)
+            for (a, b), h in zip(spans, self.horizon, strict=True)
+        ]
+        widths = np.repeat(1 + np.array(self.horizon), np.diff(self.bounds))
+        return _lists(pa.array(np.concatenate(pieces)), widths)
 
-    def nodes(self) -> Iterator[tuple[int, slice]]:
-        """Each node and its rows."""
-        starts = np.flatnonzero(np.diff(self.node)) + 1
-        bounds = [0, *starts.tolist(), self.node.size]
-        for a, b in itertools.pairwise(bounds):
-            yield int(self.node[a]), slice(a, b)
+    def changed(self, values: npt.NDArray[np.int64], last: list[int]) -> npt.NDArray[np.bool_]:
+        """Rows whose value differs from the row before; a node's first row from ``last[j]``."""
+        before = np.empty_like(values)
+        before[1:] = values[:-1]
+        before[self.bounds[:-1]] = last
+        out: npt.NDArray[np.bool_] = values != before
+        return out
 
-
-def _changed(values: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
-    """``values[i] != values[i - 1]``; the first entry is left ``True``."""
-    out = np.ones(values.size, dtype=np.bool_)
-    out[1:] = values[1:] != values[:-1]
-    return out
+    def last(self, values: npt.NDArray[np.int64]) -> list[int]:
+        """Each node's value in its newest row."""
+        out: list[int] = values[self.bounds[1:] - 1].tolist()
+        return out
 
 
 def _optional_int(
@@ -590,106 +641,156 @@ def _optional_int(
     return np.array([0 if v is None else v for v in values], dtype=np.int64), present
 
 
-@functools.lru_cache(maxsize=64)
-def _offsets(rows: int, width: int) -> npt.NDArray[np.int32]:
-    """List offsets of ``rows`` rows of ``width`` values (the same few shapes recur)."""
-    offsets = np.arange(0, rows * width + 1, width, dtype=np.int32)
-    offsets.flags.writeable = False  # shared between calls
-    return offsets
-
-
 def _ms(ns: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
     return ns / _NS_PER_MS
 
 
-class _Columns:
-    """Builds one node's (or the pool's) chunks over a shared pair of timelines."""
+class _Timeline:
+    """An index column over a ready Arrow array (a :class:`rerun.TimeColumnLike`)."""
 
-    def __init__(self, k: npt.NDArray[np.int64] | None, t_ns: npt.NDArray[np.int64]) -> None:
-        self._k = k
-        self._t = t_ns
-        self._all = self._indexes(None)
-        self.chunks: list[Chunk] = []
+    __slots__ = ("array", "name")
 
-    def _indexes(self, mask: npt.NDArray[np.bool_] | None) -> list[rr.TimeColumn]:
-        t = self._t if mask is None else self._t[mask]
-        cols = [rr.TimeColumn(layout.TIMELINE_TIME, duration=t.view("timedelta64[ns]"))]
-        if self._k is not None:
-            k = self._k if mask is None else self._k[mask]
-            cols.append(rr.TimeColumn(layout.TIMELINE_K, sequence=k))
-        return cols
+    def __init__(self, name: str, array: pa.Array) -> None:
+        self.name = name
+        self.array = array
 
-    def _rows(self, mask: npt.NDArray[np.bool_] | None) -> list[rr.TimeColumn] | None:
-        if mask is None or mask.all():
-            return self._all
-        if not mask.any():
-            return None
-        return self._indexes(mask)
+    def timeline_name(self) -> str:
+        return self.name
 
-    def scalars(
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+class _Lists(rr.ComponentColumn):
+    """A component column over a ready Arrow list array (one list per row).
+
+    Rerun asks a column for its descriptor and its Arrow array only (the
+    ``ComponentBatchLike`` interface); ``ComponentColumn`` itself would rebuild
+    the list array from offsets on every call, so its ``__init__`` is not used.
+    """
+
+    def __init__(self, descriptor: rr.ComponentDescriptor, array: pa.Array) -> None:
+        self.descriptor = descriptor
+        self._array = array
+
+    def component_descriptor(self) -> rr.ComponentDescriptor:
+        return self.descriptor
+
+    def as_arrow_array(self) -> pa.Array:
+        return self._array
+
+
+def _lists(values: pa.Array, widths: npt.NDArray[np.int64] | int) -> pa.Array:
+    """``values`` cut into one list per row, ``widths`` long (one width for all rows, or each's)."""
+    if isinstance(widths, int):
+        offsets = np.arange(0, len(values) + 1, widths, dtype=np.int32)
+    else:
+        offsets = np.zeros(widths.size + 1, dtype=np.int32)
+        np.cumsum(widths, out=offsets[1:])
+    return pa.ListArray.from_arrays(pa.array(offsets), values)
+
+
+class _Rows:
+    """Rows of a batch grouped by node (or of one entity), as Arrow index columns.
+
+    Component data is turned into Arrow once for all the rows; a node's chunk
+    takes slices, which cost a fraction of building arrays per node.
+
+    Parameters
+    ----------
+    bounds
+        Row bounds of each group: group ``j`` has rows ``bounds[j]:bounds[j + 1]``.
+    time_ns
+        The ``time`` timeline of each row (ns since the run's origin).
+    k
+        The ``k`` timeline of each row, or ``None`` for rows on ``time`` only.
+    """
+
+    def __init__(
         self,
-        path: str,
-        values: npt.NDArray[np.float64],
-        mask: npt.NDArray[np.bool_] | None = None,
+        bounds: npt.NDArray[np.int64],
+        time_ns: npt.NDArray[np.int64],
+        k: npt.NDArray[np.int64] | None,
     ) -> None:
-        indexes = self._rows(mask)
-        if indexes is None:
-            return
-        data = values if mask is None else values[mask]
-        column = rr.ComponentColumn(_SCALARS, rr.components.ScalarBatch(data))
-        self.chunks.append(Chunk.from_columns(path, indexes, [column]))
+        self.bounds = bounds
+        self._time_ns = time_ns
+        self._k = k
+        time_col = pa.array(time_ns.view("timedelta64[ns]"))
+        self._index = [(layout.TIMELINE_TIME, time_col)]
+        if k is not None:
+            self._index.append((layout.TIMELINE_K, pa.array(k)))
 
-    def matrix(self, path: str, values: npt.NDArray[np.float64]) -> None:
-        """One row per sample, one instance per column of ``values`` (NaN: not carried)."""
-        offsets = _offsets(*values.shape)
-        batch = rr.components.ScalarBatch(values.reshape(-1))
-        column = rr.ComponentColumn(_SCALARS, batch, offsets=offsets)
-        self.chunks.append(Chunk.from_columns(path, self._all, [column]))
+    @classmethod
+    def one_group(
+        cls, time_ns: npt.NDArray[np.int64], k: npt.NDArray[np.int64] | None = None
+    ) -> _Rows:
+        """Rows of one entity."""
+        return cls(np.array([0, time_ns.size], dtype=np.int64), time_ns, k)
 
-    def states(self, path: str, states: list[str], mask: npt.NDArray[np.bool_]) -> None:
-        indexes = self._rows(mask)
-        if indexes is not None:
-            self.chunks.append(
-                Chunk.from_columns(path, indexes, rr.StateChange.columns(state=states))
-            )
+    def subset(self, mask: npt.NDArray[np.bool_]) -> _Rows:
+        """The rows where ``mask`` is set, grouped as before."""
+        rows = np.flatnonzero(mask)
+        bounds = np.searchsorted(rows, self.bounds)
+        return _Rows(bounds, self._time_ns[rows], None if self._k is None else self._k[rows])
 
-    def texts(
-        self, path: str, texts: list[str], levels: list[str], mask: npt.NDArray[np.bool_] | None
-    ) -> None:
-        indexes = self._rows(mask)
-        if indexes is not None:
-            self.chunks.append(
-                Chunk.from_columns(path, indexes, rr.TextLog.columns(text=texts, level=levels))
-            )
+    def chunks(
+        self, paths: Sequence[str], columns: Sequence[tuple[rr.ComponentDescriptor, pa.Array]]
+    ) -> list[Chunk]:
+        """One chunk per non-empty group: ``paths[j]`` gets the group's rows of ``columns``.
+
+        Each column is an Arrow array of one list per row (of all the rows).
+        """
+        out = []
+        for path, (a, b) in zip(paths, itertools.pairwise(self.bounds.tolist()), strict=True):
+            if b > a:
+                index = [_Timeline(name, col.slice(a, b - a)) for name, col in self._index]
+                data = [_Lists(descriptor, col.slice(a, b - a)) for descriptor, col in columns]
+                out.append(Chunk.from_columns(path, index, data))
+        return out
+
+    def scalars(self, paths: Sequence[str], values: npt.NDArray[np.float64]) -> list[Chunk]:
+        """``values`` (a row each, one column per instance) as vector ``Scalars``."""
+        width = 1 if values.ndim == 1 else values.shape[1]
+        return self.chunks(paths, [(_SCALARS, _lists(pa.array(values.reshape(-1)), width))])
+
+    def texts(self, path: str, texts: list[str], levels: list[str]) -> list[Chunk]:
+        """A ``TextLog`` row per row of the one group."""
+        columns = rr.TextLog.columns(text=texts, level=levels)
+        return self.chunks(
+            [path], [(c.component_descriptor(), c.as_arrow_array()) for c in columns]
+        )
+
+
+#: Static styling, the same under every node: legend names of the vector entities
+#: (``input`` apart, see :func:`_input_names`), sparse ones drawn as points.
+_STYLES = [
+    *(
+        (leaf, rr.SeriesLines.columns(names=list(names)).partition([len(names)]))
+        for leaf, names in layout.INSTANCES.items()
+        if leaf != layout.INPUT
+    ),
+    *((leaf, rr.SeriesPoints.columns(markers=["circle"])) for leaf in layout.POINT_LEAVES),
+]
 
 
 def _styles(node_id: int) -> list[Chunk]:
-    """Static styling of a node: legend names of the vector entities, sparse ones as points."""
-    chunks = [
-        Chunk.from_columns(
-            layout.node_path(node_id, leaf),
-            [],
-            rr.SeriesLines.columns(names=list(names)).partition([len(names)]),
-        )
-        for leaf, names in layout.INSTANCES.items()
-        if leaf != layout.INPUT
+    """The static styling chunks of a node."""
+    return [
+        Chunk.from_columns(layout.node_path(node_id, leaf), [], columns)
+        for leaf, columns in _STYLES
     ]
-    chunks += [
-        Chunk.from_columns(
-            layout.node_path(node_id, leaf), [], rr.SeriesPoints.columns(markers=["circle"])
-        )
-        for leaf in layout.POINT_LEAVES
-    ]
-    return chunks
+
+
+@functools.cache
+def _input_name_columns(horizon: int) -> rr.ComponentColumnList:
+    names = [*layout.INSTANCES[layout.INPUT], *(f"u_f[{i}]" for i in range(horizon))]
+    return rr.SeriesLines.columns(names=names).partition([len(names)])
 
 
 def _input_names(node_id: int, horizon: int) -> Chunk:
     """Static legend names of ``input``: ``u`` and the ``horizon`` elements of ``u_f``."""
-    names = [*layout.INSTANCES[layout.INPUT], *(f"u_f[{i}]" for i in range(horizon))]
     return Chunk.from_columns(
-        layout.node_path(node_id, layout.INPUT),
-        [],
-        rr.SeriesLines.columns(names=names).partition([len(names)]),
+        layout.node_path(node_id, layout.INPUT), [], _input_name_columns(horizon)
     )
 
 
@@ -737,6 +838,7 @@ class TelemetrySink:
         self._bad_stamps = 0
         self._errors = 0
         self._nodes: dict[int, _NodeState] = {}
+        self._offsets = OffsetFilter(OFFSET_FILTER_WINDOW)
         self._blueprint_nodes = list(dict.fromkeys(config.node_ids))
         self._period_ns = round(config.sample_period_s * 1e9)
         self._stop = threading.Event()
@@ -903,22 +1005,31 @@ class TelemetrySink:
     # --- the logger thread ---------------------------------------------------------
 
     def _run(self) -> None:
+        pending = _Pending()
+        next_batch = time.monotonic() + self._interval()
         while True:
-            self._wake.wait(self._interval())
+            self._wake.wait(max(0.0, min(DRAIN_INTERVAL_S, next_batch - time.monotonic())))
             self._wake.clear()
             stopping = self._stop.is_set()
             with self._cycle:
                 requested = self._flush_requested
             with self._lock:
-                batch = self._queue
+                drained = self._queue
                 self._queue = deque(maxlen=self._capacity)
-            if batch:
+            if drained:
+                self._take(drained, pending)
+            now = time.monotonic()
+            if now < next_batch and requested == self._flush_served and not stopping:
+                continue
+            if pending.records:
                 try:
-                    self._log_batch(batch)
+                    self._log_batch(pending)
                 except Exception:  # never let one bad batch end telemetry
-                    log.exception("telemetry batch of %d records failed", len(batch))
+                    log.exception("telemetry batch of %d records failed", pending.records)
                     with self._lock:
-                        self._errors += len(batch)
+                        self._errors += pending.records
+                pending = _Pending()
+            next_batch = now + self._interval()
             with self._cycle:
                 self._flush_served = requested
                 self._cycle.notify_all()
@@ -931,172 +1042,174 @@ class TelemetrySink:
         low, high = ADAPTIVE_INTERVAL_S
         return min(max(ADAPTIVE_S_PER_NODE * len(self._nodes), low), high)
 
-    def _log_batch(self, batch: Iterable[Record]) -> None:
+    def _take(self, drained: deque[Record], pending: _Pending) -> None:
+        """Sort drained records into ``pending``; exchanges become columns right away."""
         exchanges: list[ExchangeRecord] = []
-        switches: dict[int, list[ModeSwitch]] = {}
-        binds: dict[int, list[BindEvent]] = {}
-        pool: list[PoolStats] = []
         errors = 0
-        for rec in batch:
+        for rec in drained:
             if type(rec) is ExchangeRecord:
                 exchanges.append(rec)
             elif type(rec) is ModeSwitch:
-                switches.setdefault(rec.node_id, []).append(rec)
+                pending.switches.setdefault(rec.node_id, []).append(rec)
             elif type(rec) is BindEvent:
-                binds.setdefault(rec.node_id, []).append(rec)
+                pending.binds.setdefault(rec.node_id, []).append(rec)
             elif type(rec) is PoolStats:
-                pool.append(rec)
+                pending.pool.append(rec)
             else:
                 errors += 1
-        chunks: list[Chunk] = []
-        seen = dict.fromkeys(itertools.chain((r.node_id for r in exchanges), switches, binds))
-        new_nodes = [n for n in seen if n not in self._nodes]
+        pending.records += len(drained) - errors - len(exchanges)
+        if exchanges:
+            try:
+                pending.exchanges.append(_exchange_columns(exchanges))
+            except Exception:  # a record with values of the wrong type
+                log.exception("telemetry: %d exchange records failed", len(exchanges))
+                errors += len(exchanges)
+            else:
+                pending.records += len(exchanges)
+        if errors:
+            with self._lock:
+                self._errors += errors
+
+    def _log_batch(self, pending: _Pending) -> None:
+        seen = [
+            *(n for block in pending.exchanges for n in dict.fromkeys(block["node_id"].tolist())),
+            *pending.switches,
+            *pending.binds,
+        ]
+        new_nodes = [n for n in dict.fromkeys(seen) if n not in self._nodes]
         for node in new_nodes:
             self._nodes[node] = _NodeState()
-        if exchanges:
-            chunks += self._exchange_chunks(exchanges)
-        for node, events in switches.items():
+        chunks: list[Chunk] = []
+        if pending.exchanges:
+            chunks += self._exchange_chunks(pending.exchanges)
+        for node, events in pending.switches.items():
             chunks += self._switch_chunks(node, events)
-        for node, bind_events in binds.items():
+        for node, bind_events in pending.binds.items():
             chunks += self._bind_chunks(node, bind_events)
-        if pool:
-            chunks += self._pool_chunks(pool)
-        logged = len(exchanges) + len(pool)
-        logged += sum(len(group) for by_node in (switches, binds) for group in by_node.values())
+        if pending.pool:
+            chunks += self._pool_chunks(pending.pool)
         with self._lock:
-            self._logged += logged
+            self._logged += pending.records
             self._batches += 1
-            self._errors += errors
             stats = (self._submitted, self._dropped, self._logged)
         chunks += self._own_stats_chunks(stats)
         grown = [n for n in new_nodes if n not in self._blueprint_nodes]
         for out in self._outputs:
             if grown:
                 out.put(layout.default_blueprint([*self._blueprint_nodes, *grown]), 0)
-            out.put(chunks, logged)
+            out.put(chunks, pending.records)
         self._blueprint_nodes += grown
 
     def _time(self, t_ns: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
         return t_ns - self._config.time_origin_ns
 
-    def _exchange_chunks(self, recs: list[ExchangeRecord]) -> list[Chunk]:
-        """Chunks of a batch of exchanges of any nodes."""
-        f = _ExchangeArrays(recs, self._period_ns)
+    def _exchange_chunks(self, blocks: list[_Columns]) -> list[Chunk]:
+        """Chunks of a batch of exchanges of any nodes: one per entity per node."""
+        b = _ExchangeBatch(blocks, self._period_ns)
+        states = [self._nodes[node] for node in b.node_ids]
         chunks: list[Chunk] = []
-        for node, rows in f.nodes():
-            chunks += self._node_chunks(node, f, rows)
+        for node, state, horizon in zip(b.node_ids, states, b.horizon, strict=True):
+            if not state.styled:
+                chunks += _styles(node)
+                state.styled = True
+            if horizon != state.horizon:
+                chunks.append(_input_names(node, horizon))
+                state.horizon = horizon
+
+        def paths(leaf: str) -> list[str]:
+            return [layout.node_path(node, leaf) for node in b.node_ids]
+
+        rows = _Rows(b.bounds, self._time(b.t_ns), b.k)
+        offset = self._split(b, states)
+        chunks += rows.scalars(paths(layout.OUTPUT), b.output)
+        chunks += rows.chunks(paths(layout.INPUT), [(_SCALARS, b.input_lists())])
+        chunks += rows.scalars(paths(layout.DELAY), b.delay)
+        chunks += rows.scalars(paths(layout.TAU), b.tau)
+        chunks += rows.scalars(paths(layout.TIMING), b.timing)
+        if offset is not None:
+            moved, estimate_ms = offset
+            chunks += rows.subset(moved).scalars(paths(layout.DELAY_OFFSET), estimate_ms)
+
+        losses = b.changed(b.losses, [s.losses for s in states])
+        if losses.any():
+            counts = b.losses[losses].astype(np.float64)
+            chunks += rows.subset(losses).scalars(paths(layout.LOSSES), counts)
+        for leaf, flagged in ((layout.SKIPPED, b.skipped), (layout.LATE, b.late)):
+            if flagged.any():
+                ones = np.ones(np.count_nonzero(flagged))
+                chunks += rows.subset(flagged).scalars(paths(leaf), ones)
+        lanes = (
+            (layout.MODE, b.mode, _MODE_NAMES, [s.mode for s in states]),
+            (layout.SOURCE, b.source, _SOURCE_NAMES, [s.source for s in states]),
+        )
+        for leaf, values, names, last in lanes:
+            changed = b.changed(values, last)
+            if changed.any():
+                states_col = _lists(pa.array(names[values[changed]]), 1)
+                chunks += rows.subset(changed).chunks(paths(leaf), [(_STATE, states_col)])
+        news = zip(b.last(b.mode), b.last(b.source), b.last(b.losses), strict=True)
+        for state, (mode, source, count) in zip(states, news, strict=True):
+            state.mode, state.source, state.losses = mode, source, count
         return chunks
 
-    def _node_chunks(self, node: int, f: _ExchangeArrays, rows: slice) -> list[Chunk]:
-        state = self._nodes[node]
-        cols = _Columns(f.k[rows], self._time(f.t_ns[rows]))
-
-        def path(leaf: str) -> str:
-            return layout.node_path(node, leaf)
-
-        horizon = int(f.uf_len[rows].max())
-        delay = f.delay[rows]
-        stamped = f.stamped[rows]
-        if stamped.any():
-            delay = delay.copy()
-            self._split(state, delay, f, rows, stamped, cols, path(layout.DELAY_OFFSET))
-        cols.matrix(path(layout.OUTPUT), f.output[rows])
-        cols.matrix(path(layout.INPUT), f.input[rows, : 1 + horizon])
-        cols.matrix(path(layout.DELAY), delay)
-        cols.matrix(path(layout.TAU), f.tau[rows])
-        cols.matrix(path(layout.TIMING), f.timing[rows])
-
-        losses = f.losses[rows]
-        changed = f.losses_changed[rows].copy()
-        changed[0] = state.losses is None or losses[0] != state.losses
-        cols.scalars(path(layout.LOSSES), losses.astype(np.float64), changed)
-        state.losses = int(losses[-1])
-        ones = np.ones(losses.size, dtype=np.float64)
-        cols.scalars(path(layout.SKIPPED), ones, f.skipped[rows])
-        cols.scalars(path(layout.LATE), ones, f.late[rows])
-        state.mode = self._state_lane(
-            cols, path(layout.MODE), Mode, f.mode[rows], f.mode_changed[rows], state.mode
-        )
-        state.source = self._state_lane(
-            cols, path(layout.SOURCE), Source, f.source[rows], f.source_changed[rows], state.source
-        )
-
-        styling: list[Chunk] = []
-        if not state.styled:
-            styling += _styles(node)
-            state.styled = True
-        if horizon != state.horizon:
-            styling.append(_input_names(node, horizon))
-            state.horizon = horizon
-        return styling + cols.chunks
-
     def _split(
-        self,
-        state: _NodeState,
-        delay: npt.NDArray[np.float64],
-        f: _ExchangeArrays,
-        rows: slice,
-        stamped: npt.NDArray[np.bool_],
-        cols: _Columns,
-        offset_path: str,
-    ) -> None:
-        """Fill uplink/downlink of ``delay`` from the offset filter; log the offset's moves."""
-        t0, t1, t2, t3 = (a[rows][stamped] for a in (f.t0, f.t1, f.t2, f.t3))
-        split = state.offsets.update(t0, t1, t2, t3)
-        where = np.flatnonzero(stamped)[split.valid]
-        delay[where, 1] = _ms(split.uplink_ns[split.valid])
-        delay[where, 3] = _ms(split.downlink_ns[split.valid])
-        bad = int(split.valid.size - where.size)
+        self, b: _ExchangeBatch, states: list[_NodeState]
+    ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]] | None:
+        """Fill uplink/downlink of ``b.delay``; the rows where the offset estimate moved.
+
+        Returns
+        -------
+        tuple or None
+            The rows that get a ``delay/offset`` row and their estimates (ms), or
+            ``None`` if none does.
+        """
+        stamped = np.flatnonzero(b.stamped)
+        if not stamped.size:
+            return None
+        t0, t1, t2, t3 = (a[stamped] for a in (b.t0, b.t1, b.t2, b.t3))
+        split = self._offsets.update(b.node[stamped], t0, t1, t2, t3)
+        where = stamped[split.valid]
+        b.delay[where, 1] = _ms(split.uplink_ns[split.valid])
+        b.delay[where, 3] = _ms(split.downlink_ns[split.valid])
+        bad = int(stamped.size - where.size)
         if bad:
             with self._lock:
                 self._bad_stamps += bad
-        # Log the estimate where it moved by OFFSET_DEADBAND_NS since the last row
-        # logged (a loop, but over the few rows where it changed at all).
+        # Log the estimate where it moved by OFFSET_DEADBAND_NS since the node's last
+        # row logged (a loop, but over the few rows where it changed at all).
         est = split.offset_est_ns[split.valid]
-        moves = np.flatnonzero(_changed(est))
+        nodes = b.node[where]
+        moves = np.ones(est.size, dtype=np.bool_)
+        moves[1:] = (est[1:] != est[:-1]) | (nodes[1:] != nodes[:-1])
+        last = {node: s.offset for node, s in zip(b.node_ids, states, strict=True)}
         logged: list[int] = []
-        last = state.offset
-        for i in moves.tolist():
-            if last is None or abs(int(est[i]) - last) >= OFFSET_DEADBAND_NS:
-                last = int(est[i])
+        candidates = zip(
+            np.flatnonzero(moves).tolist(), nodes[moves].tolist(), est[moves].tolist(), strict=True
+        )
+        for i, node, value in candidates:
+            previous = last[node]
+            if previous is None or abs(value - previous) >= OFFSET_DEADBAND_NS:
+                last[node] = value
                 logged.append(i)
-        state.offset = last
-        if logged:
-            mask = np.zeros(delay.shape[0], dtype=np.bool_)
-            mask[where[logged]] = True
-            values = np.zeros(delay.shape[0], dtype=np.float64)
-            values[where[logged]] = _ms(est[logged])
-            cols.scalars(offset_path, values, mask)
-
-    @staticmethod
-    def _state_lane(
-        cols: _Columns,
-        path: str,
-        kind: type[_State],
-        values: npt.NDArray[np.int64],
-        changed_in_batch: npt.NDArray[np.bool_],
-        last: _State | None,
-    ) -> _State:
-        """Log a StateChange where ``values`` differ from the one before; return the last."""
-        first_changed = last is None or values[0] != last
-        if first_changed or changed_in_batch[1:].any():
-            changed = changed_in_batch.copy()
-            changed[0] = first_changed
-            cols.states(path, [kind(v).name for v in values[changed]], changed)
-        return kind(values[-1])
+        for node, s in zip(b.node_ids, states, strict=True):
+            s.offset = last[node]
+        if not logged:
+            return None
+        moved = np.zeros(b.node.size, dtype=np.bool_)
+        moved[where[logged]] = True
+        return moved, _ms(est[logged])
 
     def _switch_chunks(self, node: int, events: list[ModeSwitch]) -> list[Chunk]:
         events.sort(key=operator.attrgetter("k"))
         k = np.array([e.k for e in events], dtype=np.int64)
-        cols = _Columns(k, self._time(np.array([e.t_ns for e in events], dtype=np.int64)))
+        rows = _Rows.one_group(self._time(np.array([e.t_ns for e in events], dtype=np.int64)), k)
         texts = [
             f"{e.old.name} → {e.new.name}" + (f": {e.reason}" if e.reason else "") for e in events
         ]
-        cols.texts(layout.node_path(node, layout.EVENTS), texts, ["INFO"] * len(events), None)
-        return cols.chunks
+        return rows.texts(layout.node_path(node, layout.EVENTS), texts, ["INFO"] * len(events))
 
     def _bind_chunks(self, node: int, events: list[BindEvent]) -> list[Chunk]:
-        cols = _Columns(None, self._time(np.array([e.t_ns for e in events], dtype=np.int64)))
+        rows = _Rows.one_group(self._time(np.array([e.t_ns for e in events], dtype=np.int64)))
         texts = []
         for e in events:
             text = f"{e.kind.value}: internal {e.internal}, mapped {e.mapped}"
@@ -1104,41 +1217,48 @@ class TelemetrySink:
                 text += f" (was {e.previous})"
             texts.append(text)
         levels = ["WARN" if e.kind is BindKind.EXPIRED else "INFO" for e in events]
-        cols.texts(layout.node_path(node, layout.BIND), texts, levels, None)
-        return cols.chunks
+        return rows.texts(layout.node_path(node, layout.BIND), texts, levels)
 
     def _pool_chunks(self, stats: list[PoolStats]) -> list[Chunk]:
         stats.sort(key=operator.attrgetter("t_ns"))
-        cols = _Columns(None, self._time(np.array([s.t_ns for s in stats], dtype=np.int64)))
+        rows = _Rows.one_group(self._time(np.array([s.t_ns for s in stats], dtype=np.int64)))
+        chunks: list[Chunk] = []
 
         def series(path: str, values: Iterable[float]) -> None:
-            cols.scalars(path, np.fromiter(values, dtype=np.float64, count=len(stats)))
+            chunks.extend(
+                rows.scalars([path], np.fromiter(values, dtype=np.float64, count=len(stats)))
+            )
 
         series(layout.POOL_NODES_SERVED, (s.nodes_served for s in stats))
         series(layout.POOL_PACKETS_IN, (s.packets_in for s in stats))
         series(layout.POOL_PACKETS_OUT, (s.packets_out for s in stats))
         series(layout.POOL_WORKER_RESTARTS, (s.worker_restarts for s in stats))
-        self._keyed_series(cols, stats, lambda s: s.drops, layout.pool_drop_path)
-        self._keyed_series(cols, stats, lambda s: s.worker_load, layout.pool_worker_load_path)
-        return cols.chunks
+        chunks += self._keyed_series(rows, stats, lambda s: s.drops, layout.pool_drop_path)
+        chunks += self._keyed_series(
+            rows, stats, lambda s: s.worker_load, layout.pool_worker_load_path
+        )
+        return chunks
 
     @staticmethod
     def _keyed_series(
-        cols: _Columns,
+        rows: _Rows,
         stats: list[PoolStats],
         get: Callable[[PoolStats], Mapping[_Key, float]],
         path: Callable[[_Key], str],
-    ) -> None:
+    ) -> list[Chunk]:
         """One entity per key; rows where the snapshot has that key."""
+        chunks: list[Chunk] = []
         keys = dict.fromkeys(key for s in stats for key in get(s))
         for key in keys:
             present = np.fromiter((key in get(s) for s in stats), dtype=np.bool_)
-            values = np.fromiter((get(s).get(key, 0.0) for s in stats), dtype=np.float64)
-            cols.scalars(path(key), values, present)
+            values = np.fromiter((get(s)[key] for s in stats if key in get(s)), dtype=np.float64)
+            chunks += rows.subset(present).scalars([path(key)], values)
+        return chunks
 
     def _own_stats_chunks(self, stats: tuple[int, int, int]) -> list[Chunk]:
-        cols = _Columns(None, self._time(np.array([time.monotonic_ns()], dtype=np.int64)))
+        rows = _Rows.one_group(self._time(np.array([time.monotonic_ns()], dtype=np.int64)))
+        chunks: list[Chunk] = []
         for name, value in zip(("submitted", "dropped", "logged"), stats, strict=True):
             path = layout.telemetry_stat_path(self._config.name, name)
-            cols.scalars(path, np.array([value], dtype=np.float64))
-        return cols.chunks
+            chunks += rows.scalars([path], np.array([value], dtype=np.float64))
+        return chunks

@@ -3,7 +3,6 @@ recording whose delays the fake edges noted down independently."""
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import random
@@ -114,37 +113,53 @@ def test_delay_units_round_like_the_compensator() -> None:
 
 
 def test_offset_filter_equals_the_scalar_estimator() -> None:
+    """Three nodes' exchanges in batches cut anywhere (a node may be absent from one):
+    each node's figures are those of its own scalar estimator."""
     rng = np.random.default_rng(11)
+    nodes = (4, 1, 9)
+    n = 300
     for window in (1, 4, 64):
-        n = 300
-        t0 = np.cumsum(rng.integers(1, 5, n)) * MS
-        up, cloud, down = (rng.integers(0, 6, n) * 100_000 for _ in range(3))
-        t1 = t0 + up + 7 * MS + rng.integers(-2, 3, n)
-        t2 = t1 + cloud
-        t3 = t0 + up + cloud + down
-        t3 = np.where(rng.random(n) < 0.05, t0 - 1, t3)  # impossible stamps, refused
-        reference = DelayEstimator(window)
+        stamps = {}
+        for node in nodes:
+            t0 = np.cumsum(rng.integers(1, 5, n)) * MS
+            up, cloud, down = (rng.integers(0, 6, n) * 100_000 for _ in range(3))
+            t1 = t0 + up + node * MS + rng.integers(-2, 3, n)
+            t2 = t1 + cloud
+            t3 = t0 + up + cloud + down
+            t3 = np.where(rng.random(n) < 0.05, t0 - 1, t3)  # impossible stamps, refused
+            stamps[node] = (t0, t1, t2, t3)
         vectorised = OffsetFilter(window)
-        cuts = [0, 1, 50, 51, 170, n]
-        splits = [
-            vectorised.update(*(a[i:j] for a in (t0, t1, t2, t3)))
-            for i, j in itertools.pairwise(cuts)
-        ]
-        up_v = np.concatenate([s.uplink_ns for s in splits])
-        down_v = np.concatenate([s.downlink_ns for s in splits])
-        off_v = np.concatenate([s.offset_est_ns for s in splits])
-        valid = np.concatenate([s.valid for s in splits])
-        for i in range(n):
-            fig = reference.update(ExchangeStamps(*(int(a[i]) for a in (t0, t1, t2, t3))))
-            if isinstance(fig, BadStamps):
-                assert not valid[i]
-                continue
-            assert valid[i]
-            assert (up_v[i], down_v[i], off_v[i]) == (
-                fig.uplink_ns,
-                fig.downlink_ns,
-                fig.offset_est_ns,
+        got: dict[int, list[tuple[bool, int, int, int]]] = {node: [] for node in nodes}
+        cuts = {4: [0, 1, 50, 51, 170, n], 1: [0, 0, 60, 61, 200, n], 9: [0, 2, 2, 130, 131, n]}
+        for batch in range(5):
+            rows = [(node, *cuts[node][batch : batch + 2]) for node in nodes]
+            node_col = np.concatenate([np.full(b - a, node) for node, a, b in rows])
+            split = vectorised.update(
+                node_col,
+                *(np.concatenate([stamps[node][i][a:b] for node, a, b in rows]) for i in range(4)),
             )
+            figures = zip(
+                node_col.tolist(),
+                split.valid.tolist(),
+                split.uplink_ns.tolist(),
+                split.downlink_ns.tolist(),
+                split.offset_est_ns.tolist(),
+                strict=True,
+            )
+            for node, *fig in figures:
+                got[node].append(tuple(fig))  # type: ignore[arg-type]
+        for node in nodes:
+            reference = DelayEstimator(window)
+            assert len(got[node]) == n
+            for i in range(n):
+                want = reference.update(ExchangeStamps(*(int(a[i]) for a in stamps[node])))
+                if isinstance(want, BadStamps):
+                    assert not got[node][i][0]
+                    continue
+                assert got[node][i] == (True, want.uplink_ns, want.downlink_ns, want.offset_est_ns)
+    with pytest.raises(ValueError, match="contiguous"):
+        one = np.zeros(3, dtype=np.int64)
+        OffsetFilter(4).update(np.array([1, 2, 1]), one, one, one, one)
 
 
 # --- dpccs-analyze on a synthetic recording --------------------------------------------

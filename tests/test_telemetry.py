@@ -370,6 +370,45 @@ def test_blueprint_queries_name_existing_entities() -> None:
     assert list(delays.contents) == [layout.node_path(n, layout.DELAY) for n in (1, 2)]
 
 
+def test_each_node_gets_its_own_horizon_in_a_batch(tmp_path: Path) -> None:
+    """One batch of three nodes with different horizons (node 3 never answered):
+    each node's ``input`` rows are ``u`` and its own longest ``u_f``, named so."""
+    path = tmp_path / "horizons.rrd"
+    sink = TelemetrySink(SinkConfig.new(rrd_path=path, flush_interval_s=3600.0))
+    rng = random.Random(5)
+    horizons = {1: HORIZON, 2: 2, 3: 0}
+    per_node = {
+        n: [r._replace(u_f=r.u_f[: horizons[n]]) for r in exchanges(n, rng)[:30]] for n in NODES
+    }
+    for k in range(30):
+        for n in NODES:
+            sink.submit(per_node[n][k])
+    assert sink.close().logged == 90
+    rows, static = read_back(path)
+    for n, recs in per_node.items():
+        width = horizons[n]
+        inp = rows[layout.node_path(n, layout.INPUT)]
+        nan_equal(inp.values, [[r.u, *r.u_f, *[np.nan] * (width - len(r.u_f))] for r in recs])
+        names = static[layout.node_path(n, layout.INPUT)]["SeriesLines:names"]
+        assert names == ["u", *(f"u_f[{i}]" for i in range(width))]
+
+
+def test_records_with_values_out_of_range_are_counted(tmp_path: Path) -> None:
+    path = tmp_path / "bad-values.rrd"
+    sink = TelemetrySink(SinkConfig.new(rrd_path=path, flush_interval_s=3600.0))
+    good = exchanges(1, random.Random(6))
+    sink.submit(good[0]._replace(mode=7))  # type: ignore[arg-type]
+    assert sink.flush(timeout_s=60)
+    sink.submit(good[1]._replace(y="high"))  # type: ignore[arg-type]
+    assert sink.flush(timeout_s=60)
+    for rec in good[2:10]:
+        sink.submit(rec)
+    stats = sink.close()
+    assert (stats.errors, stats.logged) == (2, 8)
+    rows, _ = read_back(path)
+    assert rows[layout.node_path(1, layout.OUTPUT)].k == list(range(2, 10))
+
+
 def test_queue_drops_the_oldest_and_counts(tmp_path: Path) -> None:
     path = tmp_path / "drops.rrd"
     config = SinkConfig.new(rrd_path=path, capacity=10, flush_interval_s=3600.0)
