@@ -147,10 +147,13 @@ class SinkConfig:
     serve_memory_limit
         How much the server buffers for late viewers (Rerun syntax, e.g. ``"1GiB"``).
     capacity
-        Records the queue holds before dropping the oldest.
+        Records the queue holds before dropping the oldest; also the most the
+        logger holds before it logs a batch early.
     flush_interval_s
-        How often the logger drains the queue and logs a batch; ``None`` adapts
-        it to the number of nodes (0.5 s for up to 25 nodes, up to 2 s at 100).
+        How often the logger logs a batch; ``None`` adapts it to the number of
+        nodes (0.5 s for up to 25 nodes, up to 2 s at 100).
+    drain_interval_s
+        How often the logger takes the queued records, between batches.
     sample_period_s
         The loop's Ts, for ``tau`` and stored in the recording for the analysis.
     name
@@ -171,6 +174,7 @@ class SinkConfig:
     serve_memory_limit: str = "1GiB"
     capacity: int = DEFAULT_CAPACITY
     flush_interval_s: float | None = None
+    drain_interval_s: float = DRAIN_INTERVAL_S
     sample_period_s: float = defaults.SAMPLE_PERIOD_S
     name: str = "pool"
     node_ids: tuple[int, ...] = ()
@@ -496,7 +500,7 @@ _Columns = dict[str, npt.NDArray[Any]]
 def _exchange_columns(recs: list[ExchangeRecord]) -> _Columns:
     """Exchange records as numpy columns in arrival order, named after the fields.
 
-    The logger does this every :data:`DRAIN_INTERVAL_S`, long before it logs
+    The logger does this every ``drain_interval_s``, long before it logs
     the batch, so that the records die young.
     """
     raw = dict(zip(ExchangeRecord._fields, zip(*recs, strict=True), strict=True))
@@ -1008,7 +1012,8 @@ class TelemetrySink:
         pending = _Pending()
         next_batch = time.monotonic() + self._interval()
         while True:
-            self._wake.wait(max(0.0, min(DRAIN_INTERVAL_S, next_batch - time.monotonic())))
+            drain = self._config.drain_interval_s
+            self._wake.wait(max(0.0, min(drain, next_batch - time.monotonic())))
             self._wake.clear()
             stopping = self._stop.is_set()
             with self._cycle:
@@ -1019,7 +1024,8 @@ class TelemetrySink:
             if drained:
                 self._take(drained, pending)
             now = time.monotonic()
-            if now < next_batch and requested == self._flush_served and not stopping:
+            due = now >= next_batch or pending.records >= self._capacity
+            if not due and requested == self._flush_served and not stopping:
                 continue
             if pending.records:
                 try:

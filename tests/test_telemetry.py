@@ -411,7 +411,10 @@ def test_records_with_values_out_of_range_are_counted(tmp_path: Path) -> None:
 
 def test_queue_drops_the_oldest_and_counts(tmp_path: Path) -> None:
     path = tmp_path / "drops.rrd"
-    config = SinkConfig.new(rrd_path=path, capacity=10, flush_interval_s=3600.0)
+    # Records are taken from the queue only when a batch is logged.
+    config = SinkConfig.new(
+        rrd_path=path, capacity=10, flush_interval_s=3600.0, drain_interval_s=3600.0
+    )
     sink = TelemetrySink(config)
     for rec in exchanges(1, random.Random(1))[:25]:
         sink.submit(rec)
@@ -436,7 +439,13 @@ def test_unreachable_viewer_blocks_nothing(tmp_path: Path) -> None:
     ~5 s tries to attach to the dead endpoint and to let go of it)."""
     path = tmp_path / "down.rrd"
     url = f"rerun+http://127.0.0.1:{closed_port()}/proxy"
-    config = SinkConfig.new(rrd_path=path, connect_url=url, capacity=40, flush_interval_s=3600.0)
+    config = SinkConfig.new(
+        rrd_path=path,
+        connect_url=url,
+        capacity=40,
+        flush_interval_s=3600.0,
+        drain_interval_s=3600.0,
+    )
     sink = TelemetrySink(config)
     recs = exchanges(1, random.Random(2))
     for rec in recs[:100]:
