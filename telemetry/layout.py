@@ -7,7 +7,7 @@ them.
 Quantities that are plotted together and logged every sample share one entity
 as the instances of a vector ``Scalars`` (named in the legend by a static
 ``SeriesLines``): Rerun's cost is mostly per chunk and per row of each entity,
-so five entities per node instead of seventeen is what keeps telemetry near
+so five entities per node instead of seventeen is what keeps telemetry under
 5 % of a core for 100 nodes at 50 Hz (``benchmarks/telemetry_cost.py``).
 :data:`QUANTITIES` maps each quantity name to its entity and instance. A value
 that a sample does not carry is NaN in its row (the viewer leaves a gap).

@@ -15,12 +15,9 @@ Data flow::
 Why threads and not a process: a record crosses a thread boundary for the
 price of a deque append, while a process boundary would cost a pickle and a
 pipe write per record, several times the whole telemetry budget. The logger's
-Python work holds the GIL for about 4 µs per record, in bursts; Rerun's
-encoding and I/O run in Rust threads outside it. Where the rest of the cost
-goes (``benchmarks/telemetry_cost.py``, 100 nodes at 50 Hz): about 1 µs per
-record to turn the records into columns, 1–2 µs in Rerun's Python and Rust
-work per chunk (about seven chunks per node per batch), 3 µs in Rerun's
-encoding and file writing.
+Python work holds the GIL for about 5 µs per record, in bursts; Rerun's
+encoding and I/O (about 3 µs per record) run in Rust threads outside it
+(figures of ``benchmarks/telemetry_cost.py`` in ``docs/telemetry.md``).
 
 Why one stream and thread per output: Rerun blocks the sending thread once an
 unreachable gRPC endpoint's buffer fills (rerun-io/rerun#12620), and a stream
@@ -86,7 +83,7 @@ DEFAULT_CAPACITY = 65_536
 #: Bounds of the adaptive batching interval (``flush_interval_s=None``): the
 #: logger waits ``ADAPTIVE_S_PER_NODE`` per node, within these bounds. Rerun's
 #: cost is mostly per chunk (one per entity per node per batch), so a few nodes
-#: get a snappy live view and 100 nodes stay near 5 % of a core
+#: get a snappy live view and 100 nodes stay under 5 % of a core
 #: (benchmarks/telemetry_cost.py).
 ADAPTIVE_INTERVAL_S = (0.5, 2.0)
 ADAPTIVE_S_PER_NODE = 0.02
@@ -1023,8 +1020,7 @@ class TelemetrySink:
                 self._queue = deque(maxlen=self._capacity)
             if drained:
                 self._take(drained, pending)
-            now = time.monotonic()
-            due = now >= next_batch or pending.records >= self._capacity
+            due = time.monotonic() >= next_batch or pending.records >= self._capacity
             if not due and requested == self._flush_served and not stopping:
                 continue
             if pending.records:
@@ -1035,7 +1031,8 @@ class TelemetrySink:
                     with self._lock:
                         self._errors += pending.records
                 pending = _Pending()
-            next_batch = now + self._interval()
+            # The next interval starts once this batch is logged.
+            next_batch = time.monotonic() + self._interval()
             with self._cycle:
                 self._flush_served = requested
                 self._cycle.notify_all()
