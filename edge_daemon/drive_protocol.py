@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import enum
 import struct
+from binascii import crc_hqx
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Final
@@ -117,21 +118,11 @@ assert max(_PAYLOAD_LEN.values()) <= MAX_PAYLOAD
 # --- CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xorout) -----
 
 
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE: Final = _crc_table()
-
-
 def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
     """CRC-16/CCITT-FALSE of ``data``; its check value for ``b"123456789"`` is 0x29B1.
+
+    ``binascii.crc_hqx`` is this polynomial, unreflected, with the running value
+    as its seed: seeded 0xFFFF it is CCITT-FALSE, in C (four CRCs per tick).
 
     Parameters
     ----------
@@ -145,10 +136,7 @@ def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -
     int
         The 16-bit CRC.
     """
-    table = _CRC_TABLE
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ byte]
-    return crc
+    return crc_hqx(data, crc)
 
 
 # --- encoding (our side: violations raise) ----------------------------------------
@@ -209,7 +197,7 @@ def encode(frame: Frame) -> bytes:
                 int(status),
             )
     body = bytes((len(payload), kind)) + payload
-    return SYNC + body + crc16_ccitt_false(body).to_bytes(2, "little")
+    return SYNC + body + crc_hqx(body, 0xFFFF).to_bytes(2, "little")  # crc16_ccitt_false
 
 
 # --- decoding (their side: violations are counted) --------------------------------
@@ -259,34 +247,42 @@ class ParserStats:
         )
 
 
-def _decode_payload(kind: int, payload: bytes) -> Frame | DropReason:
-    try:
-        frame_type = FrameType(kind)
-    except ValueError:
+#: TYPE byte to frame type: a dict lookup, cheaper per frame than the enum's constructor.
+_FRAME_TYPES: Final[dict[int, FrameType]] = {kind.value: kind for kind in FrameType}
+#: Status words made of defined bits, built once (IntFlag's constructor is slow per frame);
+#: a word with reserved bits set is built when it comes, so line noise adds no table entry.
+_STATUSES: Final = tuple(Status(bits) for bits in range(1 << len(Status)))
+
+
+def _decode_payload(kind: int, buf: bytearray, length: int) -> Frame | DropReason:
+    """Decode the payload of the CRC-valid frame at the start of ``buf``."""
+    frame_type = _FRAME_TYPES.get(kind)
+    if frame_type is None:
         return DropReason.UNKNOWN_TYPE
-    if len(payload) != _PAYLOAD_LEN[frame_type]:
+    if length != _PAYLOAD_LEN[frame_type]:
         return DropReason.BAD_LENGTH
     match frame_type:
+        case FrameType.REPORT:  # first: the one frame the edge receives
+            seq, position, angle, bits = _REPORT.unpack_from(buf, HEADER_LEN)
+            if abs(position) > POSITION_LIMIT_UM or abs(angle) > ANGLE_LIMIT_URAD:
+                return DropReason.OUT_OF_RANGE
+            status = _STATUSES[bits] if bits < len(_STATUSES) else Status(bits)
+            return Report(seq, position / _MICRO, angle / _MICRO, status)
         case FrameType.COMMAND:
-            seq, angle = _COMMAND.unpack(payload)
+            seq, angle = _COMMAND.unpack_from(buf, HEADER_LEN)
             if abs(angle) > ANGLE_LIMIT_URAD:
                 return DropReason.OUT_OF_RANGE
             return Command(seq, angle / _MICRO)
         case FrameType.PING:
-            return Ping(_U32.unpack(payload)[0])
+            return Ping(_U32.unpack_from(buf, HEADER_LEN)[0])
         case FrameType.SAFE:
-            return Safe(_U32.unpack(payload)[0])
-        case FrameType.REPORT:
-            seq, position, angle, status = _REPORT.unpack(payload)
-            if abs(position) > POSITION_LIMIT_UM or abs(angle) > ANGLE_LIMIT_URAD:
-                return DropReason.OUT_OF_RANGE
-            return Report(seq, position / _MICRO, angle / _MICRO, Status(status))
+            return Safe(_U32.unpack_from(buf, HEADER_LEN)[0])
 
 
 def _crc_ok(buf: bytearray, start: int, span: int) -> bool:
     end = start + span
     received = buf[end - 2] | (buf[end - 1] << 8)
-    return crc16_ccitt_false(memoryview(buf)[start + 2 : end - 2]) == received
+    return crc_hqx(buf[start + 2 : end - 2], 0xFFFF) == received
 
 
 class FrameParser:
@@ -363,7 +359,8 @@ class FrameParser:
                 keep = 1 if buf[-1:] == SYNC[:1] else 0
                 self._skip(len(buf) - keep)
                 return frames
-            self._skip(start)
+            if start:
+                self._skip(start)
             if len(buf) < HEADER_LEN:
                 return frames
             length = buf[2]
@@ -387,7 +384,7 @@ class FrameParser:
                 torn = buf.find(SYNC, 2, span + 1) >= 0
                 self._drop(DropReason.TORN if torn else DropReason.BAD_CRC)
                 continue
-            decoded = _decode_payload(buf[3], bytes(buf[HEADER_LEN : span - CRC_LEN]))
+            decoded = _decode_payload(buf[3], buf, length)
             if isinstance(decoded, DropReason):
                 # The CRC held, so alignment is fine: skip the whole frame.
                 self._counts[decoded] += 1

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import binascii
 import math
 import struct
 
@@ -67,10 +66,19 @@ def test_crc_check_value() -> None:
     assert crc16_ccitt_false(b"") == 0xFFFF
 
 
+def bitwise_crc(data: bytes) -> int:
+    """CRC-16/CCITT-FALSE bit by bit, as docs/drive-protocol.md gives it in C."""
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
 @given(st.binary(max_size=64), st.binary(max_size=64))
-def test_crc_matches_stdlib_and_chains(a: bytes, b: bytes) -> None:
-    # binascii.crc_hqx is the same polynomial, unreflected; seeded 0xFFFF it is CCITT-FALSE.
-    assert crc16_ccitt_false(a + b) == binascii.crc_hqx(a + b, 0xFFFF)
+def test_crc_matches_the_bitwise_definition_and_chains(a: bytes, b: bytes) -> None:
+    assert crc16_ccitt_false(a + b) == bitwise_crc(a + b)
     assert crc16_ccitt_false(b, crc16_ccitt_false(a)) == crc16_ccitt_false(a + b)
 
 
