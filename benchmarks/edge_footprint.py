@@ -55,7 +55,7 @@ from pathlib import Path
 
 from common.pid import Pid, PidParams
 from common.protocol import Mode
-from edge_daemon.daemon import EVENT_LOOPS
+from edge_daemon.eventloop import EVENT_LOOPS
 from edge_daemon.fake_cloud import FakeCloud, PidAnswer
 
 REPO = Path(__file__).resolve().parents[1]

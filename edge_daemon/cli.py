@@ -9,15 +9,19 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from common.config import ConfigError, EdgeConfig, load_edge_config
-from edge_daemon.daemon import EVENT_LOOPS, StartupError, run, stats_log
+from edge_daemon.eventloop import EVENT_LOOPS, keep_openssl_out, resolve
+
+if TYPE_CHECKING:
+    from common.config import EdgeConfig
 
 _PROG = "dpccs-edge"
 # syslog priorities, which journald reads from a "<N>" prefix on each stderr line.
@@ -37,7 +41,7 @@ class _JournalFormatter(logging.Formatter):
         return f"<{_PRIORITY.get(record.levelno, 6)}>{super().format(record)}"
 
 
-def _setup_logging(level: str) -> None:
+def _setup_logging(level: str, stats_log: logging.Logger) -> None:
     handler = logging.StreamHandler(sys.stderr)
     if os.environ.get("JOURNAL_STREAM"):  # set by systemd when stderr goes to the journal
         handler.setFormatter(_JournalFormatter("%(message)s"))
@@ -56,9 +60,32 @@ def _seconds(text: str) -> float:
     return value
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """argparse's own layout, fitted to the terminal without :mod:`shutil`.
+
+    argparse sizes its formatter with ``shutil.get_terminal_size``, for every
+    argument added, and shutil imports bz2, lzma and zlib, which would stay
+    resident (about 0.4 MB) in a daemon that never prints help again.
+    """
+
+    def __init__(self, prog: str) -> None:
+        super().__init__(prog, width=self._columns() - 2)  # argparse's margin
+
+    @staticmethod
+    def _columns() -> int:
+        # What shutil.get_terminal_size().columns answers: COLUMNS, the terminal, or 80.
+        with contextlib.suppress(KeyError, ValueError):
+            return int(os.environ["COLUMNS"])
+        try:
+            return os.get_terminal_size(sys.__stdout__.fileno()).columns or 80  # type: ignore[union-attr]
+        except (AttributeError, ValueError, OSError):  # no stdout, or not a terminal
+            return 80
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=_PROG,
+        formatter_class=_HelpFormatter,
         description="DPCCS edge daemon: reads the ball position from the servo drive over "
         "RS232 every sample period, applies the cloud's delay-compensated control "
         "sequence (or the local fallback PID when the cloud is silent), and reports "
@@ -86,8 +113,8 @@ def _parser() -> argparse.ArgumentParser:
         "--event-loop",
         choices=EVENT_LOOPS,
         default="auto",
-        help="auto (default): uvloop if installed, else asyncio's own loop; asyncio "
-        "uses about 2 MB less memory, uvloop slightly less CPU",
+        help="auto (default): uvloop if installed, else asyncio's own loop; uvloop "
+        "uses less CPU, asyncio about 6 MB less memory (no OpenSSL in the process)",
     )
     p.add_argument(
         "--check",
@@ -122,6 +149,12 @@ def _summary(path: Path, config: EdgeConfig) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``dpccs-edge``; returns the exit status."""
     args = _parser().parse_args(argv)
+    if resolve(args.event_loop) == "asyncio":
+        keep_openssl_out()
+    # Imported only now: the protocol imports hmac, and asyncio imports ssl.
+    from common.config import ConfigError, load_edge_config
+    from edge_daemon.daemon import StartupError, run, stats_log
+
     try:
         config = load_edge_config(args.config)
     except ConfigError as exc:
@@ -130,7 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.check:
         print(_summary(args.config, config))
         return 0
-    _setup_logging(args.log_level)
+    _setup_logging(args.log_level, stats_log)
     try:
         return run(config, event_loop=args.event_loop, diagnostic_stall_s=args.diagnostic_stall)
     except StartupError as exc:

@@ -52,6 +52,7 @@ from common.session import Bound, EdgeSession, Rejected
 from edge_daemon.core import EdgeCore, TickResult
 from edge_daemon.drive import DriveLink, LinkChange, LinkState, SerialConfig
 from edge_daemon.drive_protocol import Frame, Report, Status
+from edge_daemon.eventloop import resolve
 from edge_daemon.notify import Notifier
 from edge_daemon.sampling import DriveSampler, Histogram, ReadingKind
 from edge_daemon.ticker import Tick, TickSchedule
@@ -794,32 +795,25 @@ def _loop_name(loop: asyncio.AbstractEventLoop | None) -> str:
     return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"
 
 
-#: ``--event-loop`` choices: uvloop if installed (``auto``), or the one named.
-EVENT_LOOPS = ("auto", "uvloop", "asyncio")
-
-
 def run(config: EdgeConfig, *, event_loop: str = "auto", diagnostic_stall_s: float = 0.0) -> int:
     """Run the daemon on the chosen event loop until it stops; the exit status.
 
-    ``auto`` takes uvloop when it is installed (slightly less CPU), else
-    asyncio's own loop (about 2 MB less resident memory).
+    ``event_loop`` is one of :data:`~edge_daemon.eventloop.EVENT_LOOPS`; ``auto``
+    takes uvloop when it is installed (less CPU), else asyncio's own loop (less
+    memory, see :mod:`edge_daemon.eventloop`).
 
     Raises
     ------
     StartupError
         As :meth:`EdgeDaemon.run`, or ``uvloop`` asked for and not installed.
     """
-    if event_loop not in EVENT_LOOPS:
-        raise ValueError(f"event loop {event_loop!r} not one of {EVENT_LOOPS}")
     factory: Callable[[], asyncio.AbstractEventLoop] | None = None
-    if event_loop != "asyncio":
+    if resolve(event_loop) == "uvloop":
         try:
             import uvloop
         except ImportError:
-            if event_loop == "uvloop":
-                raise StartupError("uvloop is not installed (pip install uvloop)") from None
-        else:
-            factory = uvloop.new_event_loop
+            raise StartupError("uvloop is not installed (pip install uvloop)") from None
+        factory = uvloop.new_event_loop
     daemon = EdgeDaemon(config, diagnostic_stall_s=diagnostic_stall_s)
     with asyncio.Runner(loop_factory=factory) as runner:
         return runner.run(daemon.run())

@@ -311,6 +311,8 @@ def test_applies_the_prescribed_element_each_tick_and_stops_safe(
         ) as r:
             await r.until(lambda: len(r.cloud_samples()) >= 150, "150 ticks under cloud control")
             await r.until(lambda: r.noted("STATUS=DDPC bound"), "a STATUS line")
+            assert r.daemon is not None
+            mapped = Path(f"/proc/{r.daemon.pid}/maps").read_text()
             status, took = await r.stop_daemon()
             assert status == 0
             assert took < 1.0, f"exit took {took:.3f} s"
@@ -341,6 +343,12 @@ def test_applies_the_prescribed_element_each_tick_and_stops_safe(
         }
         assert {"edge_daemon.daemon", "common.compensator", "serial"} <= imported
         assert not {name.split(".")[0] for name in imported} & HEAVY
+        # A start-up helper that would stay resident: argparse's terminal sizing (shutil,
+        # which maps bz2 and lzma).
+        assert "shutil" not in imported
+        # On asyncio's loop OpenSSL stays out of the process; the samples above were
+        # authenticated all the same, against the cloud's OpenSSL HMAC.
+        assert ("libcrypto" in mapped) is (event_loop == "uvloop")
 
     asyncio.run(scenario())
 
@@ -477,6 +485,47 @@ def test_ready_status_and_watchdog_and_a_stalled_loop_stops_the_pings(tmp_path: 
 
 
 # --- the command line ----------------------------------------------------------------------
+
+
+def test_keeping_openssl_out_leaves_a_correct_hmac_and_asyncio() -> None:
+    # In a process of its own: the effect is process-wide.
+    script = """
+import sys
+from edge_daemon.eventloop import keep_openssl_out
+assert keep_openssl_out()
+import asyncio, hashlib, hmac
+assert asyncio.run(asyncio.sleep(0, "ok")) == "ok"
+# RFC 4231, test case 2.
+tag = hmac.digest(b"Jefe", b"what do ya want for nothing?", "sha256").hex()
+assert tag == "5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843", tag
+try:
+    import ssl
+except ImportError:
+    pass
+else:
+    raise AssertionError("ssl imported")
+assert not keep_openssl_out()  # already applied: nothing more to do
+"""
+    done = subprocess.run(
+        [sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=WAIT
+    )
+    assert done.returncode == 0, done.stderr
+
+
+def test_keeping_openssl_out_is_refused_once_it_is_loaded() -> None:
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import hmac\nfrom edge_daemon.eventloop import keep_openssl_out\n"
+            "assert not keep_openssl_out()\nimport ssl",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=WAIT,
+    )
+    assert done.returncode == 0, done.stderr
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
