@@ -9,7 +9,9 @@ then it is stopped with SIGTERM and its exit stats are read. ``--event-loop``
 is passed to the daemon (``auto``: uvloop when installed).
 
 * RSS: ``VmRSS`` and ``VmHWM`` (peak) of the daemon from ``/proc/PID/status``
-  at the end of the window, in KiB.
+  at the end of the window, in KiB (the target's figure). As extras, PSS (shared
+  pages divided among the processes mapping them, e.g. ``libpython``) and USS
+  (pages of this process alone) from ``/proc/PID/smaps_rollup``.
 * CPU: ``utime + stime`` of the daemon from ``/proc/PID/stat`` over the
   window, divided by the window's wall time: the share of one core.
 * Tick jitter: the daemon's own histogram of tick lateness (wake-up minus
@@ -24,6 +26,8 @@ The figures are printed as measured, target met or not.
     The measured window, the sample period, the daemon's event loop.
 ``rss_kib``, ``hwm_kib``
     Resident and peak resident memory at the end of the window.
+``pss_kib``, ``uss_kib``
+    Proportional and unique set size at the end of the window.
 ``cpu_percent``
     CPU over the window, % of one core.
 ``jitter_p50_us``, ``jitter_p99_us``, ``jitter_max_us``, ``ticks``, ``skipped``
@@ -72,11 +76,14 @@ def _cpu_ticks(pid: int) -> int:
 
 
 def _memory_kib(pid: int) -> dict[str, int]:
-    out = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        key, _, value = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            out[key] = int(value.split()[0])
+    out = {"USS": 0}
+    for name, keys in (("status", ("VmRSS", "VmHWM")), ("smaps_rollup", ("Pss",))):
+        for line in Path(f"/proc/{pid}/{name}").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key in keys:
+                out[key] = int(value.split()[0])
+            elif key in ("Private_Clean", "Private_Dirty"):
+                out["USS"] += int(value.split()[0])
     return out
 
 
@@ -173,6 +180,8 @@ async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dic
         "loop": stats["loop"],
         "rss_kib": memory["VmRSS"],
         "hwm_kib": memory["VmHWM"],
+        "pss_kib": memory["Pss"],
+        "uss_kib": memory["USS"],
         "cpu_percent": round(cpu_percent, 2),
         "jitter_p50_us": jitter["p50_us"],
         "jitter_p99_us": jitter["p99_us"],
@@ -206,14 +215,16 @@ def _report(r: dict[str, object]) -> str:
         assert isinstance(us, int)
         return f"{us / 1000:.2f} ms"
 
-    rss, hwm = r["rss_kib"], r["hwm_kib"]
+    rss, hwm, pss, uss = r["rss_kib"], r["hwm_kib"], r["pss_kib"], r["uss_kib"]
     assert isinstance(rss, int) and isinstance(hwm, int)
+    assert isinstance(pss, int) and isinstance(uss, int)
     return "\n".join(
         (
             f"edge daemon over {r['duration_s']} s at {1 / float(str(r['period_s'])):g} Hz "
             f"({r['loop']}; {r['cpus']} CPUs, load {r['load_1min']:.2f} at start)",
             f"  RSS          {rss / 1024:.1f} MiB (peak {hwm / 1024:.1f} MiB)"
             f"    target <= 25 MiB: {verdict('rss')}",
+            f"               PSS {pss / 1024:.1f} MiB, USS {uss / 1024:.1f} MiB",
             f"  CPU          {r['cpu_percent']} % of one core    target <= 3 %: {verdict('cpu')}",
             f"  tick jitter  p50 {ms(r['jitter_p50_us'])}, p99 {ms(r['jitter_p99_us'])}, "
             f"max {ms(r['jitter_max_us'])}    target p99 <= 1 ms: {verdict('jitter')}",

@@ -156,8 +156,11 @@ def _open_uplink(config: EdgeConfig) -> socket.socket:
         socket.AF_INET6 if ipaddress.ip_address(config.local.host).version == 6 else socket.AF_INET
     )
     cloud = config.cloud
+    # An ASCII name goes as bytes: a str is encoded with the IDNA codec, whose import
+    # (stringprep, unicodedata) would stay resident for this one call.
+    host: str | bytes = cloud.host.encode("ascii") if cloud.host.isascii() else cloud.host
     try:
-        infos = socket.getaddrinfo(cloud.host, cloud.port, family, socket.SOCK_DGRAM)
+        infos = socket.getaddrinfo(host, cloud.port, family, socket.SOCK_DGRAM)
     except OSError as exc:
         version = "IPv6" if family == socket.AF_INET6 else "IPv4"
         raise StartupError(

@@ -343,9 +343,9 @@ def test_applies_the_prescribed_element_each_tick_and_stops_safe(
         }
         assert {"edge_daemon.daemon", "common.compensator", "serial"} <= imported
         assert not {name.split(".")[0] for name in imported} & HEAVY
-        # A start-up helper that would stay resident: argparse's terminal sizing (shutil,
-        # which maps bz2 and lzma).
-        assert "shutil" not in imported
+        # Start-up helpers that would stay resident: argparse's terminal sizing (shutil,
+        # which maps bz2 and lzma), the IDNA codec for resolving the cloud's name.
+        assert not {"shutil", "encodings.idna"} & imported
         # On asyncio's loop OpenSSL stays out of the process; the samples above were
         # authenticated all the same, against the cloud's OpenSSL HMAC.
         assert ("libcrypto" in mapped) is (event_loop == "uvloop")
