@@ -113,8 +113,8 @@ def _parser() -> argparse.ArgumentParser:
         "--event-loop",
         choices=EVENT_LOOPS,
         default="auto",
-        help="auto (default): uvloop if installed, else asyncio's own loop; uvloop "
-        "uses less CPU, asyncio about 6 MB less memory (no OpenSSL in the process)",
+        help="auto (default): uvloop if installed, else asyncio's own loop; asyncio "
+        "keeps OpenSSL out of the process: 7 MB less memory than uvloop (docs/edge.md)",
     )
     p.add_argument(
         "--check",

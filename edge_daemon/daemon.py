@@ -802,8 +802,8 @@ def run(config: EdgeConfig, *, event_loop: str = "auto", diagnostic_stall_s: flo
     """Run the daemon on the chosen event loop until it stops; the exit status.
 
     ``event_loop`` is one of :data:`~edge_daemon.eventloop.EVENT_LOOPS`; ``auto``
-    takes uvloop when it is installed (less CPU), else asyncio's own loop (less
-    memory, see :mod:`edge_daemon.eventloop`).
+    takes uvloop when it is installed, else asyncio's own loop (less memory, see
+    :mod:`edge_daemon.eventloop`).
 
     Raises
     ------

@@ -1,7 +1,7 @@
 """Which event loop the edge daemon runs on, and what asyncio's own loop keeps out of it.
 
-``auto`` takes uvloop when it is installed (about a third less CPU per wake-up),
-else asyncio's own loop. The two differ in memory through OpenSSL: uvloop
+``auto`` takes uvloop when it is installed (its loop machinery is C, not
+Python), else asyncio's own loop. The two differ in memory through OpenSSL: uvloop
 imports :mod:`ssl` whether TLS is used or not, which maps libssl and libcrypto
 (about 4 MB resident once initialised), and :mod:`hmac` maps libcrypto again
 through ``_hashlib``. The daemon speaks no TLS, and HMAC-SHA256 needs no
