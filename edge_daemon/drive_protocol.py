@@ -250,7 +250,7 @@ class ParserStats:
 #: TYPE byte to frame type: a dict lookup, cheaper per frame than the enum's constructor.
 _FRAME_TYPES: Final[dict[int, FrameType]] = {kind.value: kind for kind in FrameType}
 #: Status words made of defined bits, built once (IntFlag's constructor is slow per frame);
-#: a word with reserved bits set is built when it comes, so line noise adds no table entry.
+#: a word with reserved bits set is built as it comes, so the table stays 64 entries.
 _STATUSES: Final = tuple(Status(bits) for bits in range(1 << len(Status)))
 
 

@@ -1,10 +1,10 @@
 """Which event loop the edge daemon runs on, and what asyncio's own loop keeps out of it.
 
 ``auto`` takes uvloop when it is installed (its loop machinery is C, not
-Python), else asyncio's own loop. The two differ in memory through OpenSSL: uvloop
-imports :mod:`ssl` whether TLS is used or not, which maps libssl and libcrypto
-(about 4 MB resident once initialised), and :mod:`hmac` maps libcrypto again
-through ``_hashlib``. The daemon speaks no TLS, and HMAC-SHA256 needs no
+Python), else asyncio's own loop. The two differ in memory through OpenSSL:
+uvloop imports :mod:`ssl` whether TLS is used or not, which maps libssl and
+libcrypto (about 4 MB resident once initialised), and :mod:`hmac` maps
+libcrypto again through ``_hashlib``. The daemon speaks no TLS, and HMAC-SHA256 needs no
 OpenSSL, so on asyncio's loop :func:`keep_openssl_out` makes both imports fail
 before anything asks for them: asyncio was written for Pythons built without
 ssl, and :mod:`hashlib` and :mod:`hmac` fall back to the interpreter's own
