@@ -17,12 +17,17 @@ The load generator shares the machine. By default the pool is pinned to the firs
 half of the CPUs this process may use and the load generator to the rest
 (``os.sched_setaffinity`` before ``exec``; the pool's workers and fork server inherit
 it), so the two never compete for a core and the pool's capacity is that of its
-cores; ``--no-pin`` lets the kernel schedule everything anywhere. Either way the CPU
-time of each side over the window is read from ``/proc`` and reported: a count the
-load generator could not keep up with (tick lateness p99 above half a sample period,
-or more than 0.1 % of its ticks skipped) is reported as ``load_generator_saturated``
-instead of pass or fail, because the pool was then not offered the load. The sweep
-stops at the first count that fails or saturates the load generator.
+cores (on two CPUs: the front and its one worker share CPU 0, the load generator has
+CPU 1); ``--no-pin`` lets the kernel schedule everything anywhere. Either way the CPU
+time of each side over the window is read from ``/proc`` and reported (``pool_cores``,
+``load_cores``): a count the load generator could not keep up with (tick lateness p99
+above half a sample period, or more than 0.1 % of its ticks skipped) is reported as
+``load_generator_saturated`` instead of pass or fail, because the pool was then not
+offered the load; its CPU share says how close it came to its core. Other processes
+on the machine are not accounted for: the load average before each point is printed
+with it. The sweep stops at the first count that fails or saturates the load
+generator (``--all``: it goes on, and the capacity is still the last pass before the
+first count that did not pass).
 
 Usage::
 
@@ -35,7 +40,12 @@ JSON keys (``--json`` prints one object):
 ``config``
     ``N``, ``j``, ``lambda``, ``sample_period_s``, ``warmup_s``, ``measure_s``,
     ``pool_cpus``, ``load_cpus`` (lists, or null with ``--no-pin``), ``workers``,
-    ``cpus`` (this process's affinity), ``load_avg`` (before the run), ``plant_substep_s``.
+    ``cpus`` (this process's affinity), ``load_avg`` (before the run), ``plant_substep_s``,
+    ``accounting`` (one sentence: where the load generator ran and how it is counted),
+    ``wakeup_cpu_us`` (``same_cpu``, ``cross_cpu``: CPU time one process spends per
+    wake-up by another, measured by a ping-pong over a socket pair before the sweep; with
+    the default pinning every datagram in and every CONTROL out can be a cross-CPU
+    wake-up, which on a virtual machine can cost more than the front's own logic).
 ``points``
     One object per node count: ``nodes``; ``verdict`` (``"pass"``, ``"fail"``,
     ``"load_generator_saturated"``, ``"error"``); ``samples`` and ``controls`` in the
@@ -45,8 +55,12 @@ JSON keys (``--json`` prints one object):
     ((late + skipped + unanswered) / samples); ``ddpc_fraction`` (ticks applying a fresh
     DDPC sequence); ``pool_cores`` (split into ``front_cores`` and ``worker_cores``,
     the latter including the fork server) and ``load_cores`` (CPU seconds per second of
-    the window); ``pool_us_per_sample`` (pool CPU per sample served); ``load_jitter_ms_p99``
-    and ``load_skipped_ticks`` (the load generator's own tick lateness and misses);
+    the window); ``pool_us_per_sample`` (pool CPU per sample served, split into
+    ``front_us_per_sample`` and ``worker_us_per_sample``); ``worker_cycles_per_s`` and
+    ``samples_per_cycle`` (how often the workers stepped, and how many answers a step
+    carried on average: the fixed cost of a batched step is shared by them);
+    ``load_jitter_ms_p99`` and ``load_skipped_ticks`` (the load generator's own tick
+    lateness and misses); ``load_avg`` (1-minute load average before the point);
     ``error`` (a message, for the verdict ``"error"``).
 ``capacity``
     The largest node count that passed (0 if none), and ``limited_by``: ``"pool"`` (the
@@ -222,6 +236,41 @@ def _load_generator_main(argv: list[str]) -> int:
     return 0
 
 
+# --- the machine's wake-up cost --------------------------------------------------------------
+
+
+def wakeup_cpu_us(cpu_a: int, cpu_b: int, rounds: int = 5000) -> float:
+    """CPU µs this process spends per round trip of one byte with a forked peer.
+
+    This process runs on ``cpu_a`` meanwhile (its affinity is restored after), the
+    peer on ``cpu_b``. Each round trip is one wake-up of each side, so this is what a
+    wake-up costs the woken process, syscalls included.
+    """
+    import socket
+
+    a, b = socket.socketpair()
+    peer = os.fork()
+    if peer == 0:  # the peer: echo
+        os.sched_setaffinity(0, [cpu_b])
+        for _ in range(rounds):
+            b.recv(1)
+            b.send(b"x")
+        os._exit(0)
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, [cpu_a])
+    try:
+        t0 = time.process_time()
+        for _ in range(rounds):
+            a.send(b"x")
+            a.recv(1)
+        return round((time.process_time() - t0) / rounds * 1e6, 1)
+    finally:
+        os.sched_setaffinity(0, before)
+        os.waitpid(peer, 0)
+        a.close()
+        b.close()
+
+
 # --- one measurement point -----------------------------------------------------------------
 
 
@@ -232,14 +281,18 @@ def _pinned(cpus: list[int] | None) -> Any:
 
 
 def _status_totals(sock: Path) -> dict[str, int]:
-    answer = ctl.request(sock, {"cmd": "status"})
-    nodes = answer["result"]["nodes"]
-    return {key: sum(n[key] for n in nodes) for key in ("skipped", "dropped", "late", "unsent")}
+    status = ctl.request(sock, {"cmd": "status"})["result"]
+    nodes = status["nodes"]
+    totals = {key: sum(n[key] for n in nodes) for key in ("skipped", "dropped", "late", "unsent")}
+    for key in ("cycles", "results"):
+        totals[key] = sum(w[key] for w in status["workers"])
+    return totals
 
 
 def run_point(n: int, args: argparse.Namespace, pool_cpus: list[int] | None,
               load_cpus: list[int] | None, workers: int) -> dict[str, Any]:  # fmt: skip
     """Measure one node count; a point of the ``points`` list."""
+    load_avg = round(os.getloadavg()[0], 2)
     with tempfile.TemporaryDirectory(prefix="dpccs-capacity-") as tmp:
         path = write_config(Path(tmp), n, args.horizon, args.columns, args.lam, _free_port(),
                             workers)  # fmt: skip
@@ -252,7 +305,7 @@ def run_point(n: int, args: argparse.Namespace, pool_cpus: list[int] | None,
         line = pool.stderr.readline()
         if "serving" not in line:
             pool.kill()
-            return {"nodes": n, "verdict": "error", "error": line.strip()}
+            return {"nodes": n, "verdict": "error", "error": line.strip(), "load_avg": load_avg}
         load = subprocess.Popen(
             [sys.executable, __file__, "--load-generator", str(path), str(n), str(args.warmup),
              str(args.measure), str(args.substep)],
@@ -273,7 +326,8 @@ def run_point(n: int, args: argparse.Namespace, pool_cpus: list[int] | None,
         except (AssertionError, ValueError, OSError, subprocess.TimeoutExpired) as err:
             load.kill()
             pool.kill()
-            return {"nodes": n, "verdict": "error", "error": f"load generator: {err!r}"}
+            return {"nodes": n, "verdict": "error", "error": f"load generator: {err!r}",
+                    "load_avg": load_avg}  # fmt: skip
         finally:
             watchdog.cancel()
             pool.send_signal(signal.SIGTERM)
@@ -285,17 +339,27 @@ def run_point(n: int, args: argparse.Namespace, pool_cpus: list[int] | None,
     bad = figures["late"] + skipped + unanswered
     front_s = pool_cpu1[0] - pool_cpu0[0]
     workers_s = pool_cpu1[1] - pool_cpu0[1]
-    pool_cores = (front_s + workers_s) / (t1 - t0)
+    span = t1 - t0
+    pool_cores = (front_s + workers_s) / span
+
+    def per_sample(cpu_s: float) -> float:
+        return round(1e6 * cpu_s / max(1, samples), 1)
+
     point: dict[str, Any] = {
         "nodes": n,
+        "load_avg": load_avg,
         **figures,
         "skipped": skipped,
         "unanswered": unanswered,
         "bad_ratio": round(bad / max(1, samples), 6),
         "pool_cores": round(pool_cores, 3),
-        "front_cores": round(front_s / (t1 - t0), 3),
-        "worker_cores": round(workers_s / (t1 - t0), 3),
-        "pool_us_per_sample": round(1e6 * (front_s + workers_s) / max(1, samples), 1),
+        "front_cores": round(front_s / span, 3),
+        "worker_cores": round(workers_s / span, 3),
+        "pool_us_per_sample": per_sample(front_s + workers_s),
+        "front_us_per_sample": per_sample(front_s),
+        "worker_us_per_sample": per_sample(workers_s),
+        "worker_cycles_per_s": round(delta["cycles"] / span, 1),
+        "samples_per_cycle": round(delta["results"] / max(1, delta["cycles"]), 2),
     }
     # The load generator fell behind its own schedule: the pool was not offered the load.
     saturated = figures["load_skipped_ticks"] > BAD_RATIO_LIMIT * samples or (
@@ -346,26 +410,47 @@ def main() -> int:
         half = len(cpus) // 2
         pool_cpus, load_cpus = cpus[:half], cpus[half:]
         workers = args.workers or len(pool_cpus)
+    if pool_cpus is None:
+        accounting = (
+            "not pinned: pool and load generator (one process) share all CPUs; "
+            "each side's CPU time is reported"
+        )
+    else:
+        accounting = (
+            f"pool (front, {workers} worker(s), fork server) pinned to CPUs {pool_cpus}, the "
+            f"load generator (one process) to CPUs {load_cpus}; each side's CPU time is "
+            "reported, a point it could not keep up with is load_generator_saturated; "
+            "other processes on the machine are not accounted for (see load_avg)"
+        )
     config = {
         "N": args.horizon, "j": args.columns, "lambda": args.lam, "sample_period_s": PERIOD_S,
         "warmup_s": args.warmup, "measure_s": args.measure, "pool_cpus": pool_cpus,
         "load_cpus": load_cpus, "workers": workers, "cpus": cpus,
         "load_avg": [round(x, 2) for x in os.getloadavg()], "plant_substep_s": args.substep,
+        "accounting": accounting,
+        "wakeup_cpu_us": {
+            "same_cpu": wakeup_cpu_us(cpus[0], cpus[0]),
+            "cross_cpu": wakeup_cpu_us(cpus[0], cpus[-1]) if len(cpus) > 1 else None,
+        },
     }  # fmt: skip
+    if not args.json:
+        print(f"accounting: {accounting}", flush=True)
+        print(f"wake-up cost (CPU us per wake-up): {config['wakeup_cpu_us']}", flush=True)
     points: list[dict[str, Any]] = []
-    capacity, limited_by = 0, "sweep"
     for n in sorted(int(x) for x in args.nodes.split(",")):
         point = run_point(n, args, pool_cpus, load_cpus, min(workers, n))
         points.append(point)
         if not args.json:
             print(_row(point), flush=True)
-        if point["verdict"] == "pass":
-            capacity = n
-        elif not args.all:
-            limited_by = (
-                "load_generator" if point["verdict"] == "load_generator_saturated" else "pool"
-            )
+        if point["verdict"] != "pass" and not args.all:
             break
+    capacity, limited_by = 0, "sweep"
+    for point in points:
+        if point["verdict"] != "pass":
+            saturated = point["verdict"] == "load_generator_saturated"
+            limited_by = "load_generator" if saturated else "pool"
+            break
+        capacity = point["nodes"]
     result = {"config": config, "points": points,
               "capacity": {"nodes": capacity, "limited_by": limited_by}}  # fmt: skip
     if args.json:
@@ -384,8 +469,11 @@ def _row(p: dict[str, Any]) -> str:
         f"{c['max']} ms, bad {p['bad_ratio']:.4%} (late {p['late']}, skipped {p['skipped']}, "
         f"unanswered {p['unanswered']}), DDPC {p['ddpc_fraction']:.1%}, pool {p['pool_cores']} "
         f"cores (front {p['front_cores']}, workers {p['worker_cores']}; "
-        f"{p['pool_us_per_sample']} us/sample), load {p['load_cores']} cores, "
-        f"jitter p99 {p['load_jitter_ms_p99']} ms, skipped ticks {p['load_skipped_ticks']}"
+        f"{p['pool_us_per_sample']} us/sample = {p['front_us_per_sample']} + "
+        f"{p['worker_us_per_sample']}; {p['worker_cycles_per_s']} worker cycles/s, "
+        f"{p['samples_per_cycle']} samples/cycle), load generator {p['load_cores']} cores "
+        f"(jitter p99 {p['load_jitter_ms_p99']} ms, skipped ticks {p['load_skipped_ticks']}), "
+        f"load avg {p['load_avg']}"
     )
 
 

@@ -327,6 +327,9 @@ class FrontCore:
         self._next_stats_ns = 0
         self._stats_from_ns = 0
         self._busy_ns = [0] * workers  # compute time reported by each worker since the last stats
+        #: Answer batches received per worker (one per worker cycle) and the results they held.
+        self.worker_cycles = [0] * workers
+        self.worker_results = [0] * workers
         #: Datagrams received and sent.
         self.packets_in = 0
         self.packets_out = 0
@@ -487,18 +490,22 @@ class FrontCore:
         self.outboxes[worker].ack(ack)
         self._dirty.add(worker)
         out: list[Datagram] = []
+        results = 0
         for rec in records:
             node = self.nodes.get(rec.node_id)
             if node is None:
                 self.unknown_records += 1
                 continue
             if type(rec) is Result:
+                results += 1
                 sent = self._answer(node, rec, now_ns)
                 if sent is not None:
                     out.append(sent)
             else:
                 assert isinstance(rec, Event)
                 self._event(node, rec, now_ns)
+        self.worker_cycles[worker] += 1
+        self.worker_results[worker] += results
         self.packets_out += len(out)
         return out
 
@@ -953,6 +960,8 @@ class Front:
                 "alive": sup.alive(i),
                 "restarts": sup.restarts[i],
                 "last_exit": sup.last_exit[i],
+                "cycles": self.core.worker_cycles[i],
+                "results": self.core.worker_results[i],
                 "nodes": self.core.assignment.nodes_of(i),
             }
             for i in range(sup.workers)

@@ -17,6 +17,9 @@ Three parts:
 A worker's loop: block until a batch arrives, drain every batch that is ready,
 handle them in one cycle, write one answer batch (which acknowledges the newest
 batch drained, returning the front's credit; see :class:`~cloud_pool.ipc.Outbox`).
+A worker never waits for more samples than are there: under load, whatever arrived
+during a step makes the next batch (the load batches itself), and a light load gets
+the shortest cloud time.
 """
 
 from __future__ import annotations
@@ -51,13 +54,6 @@ MAX_DRAIN = 256
 PIPE_BUFFER = 4 << 20
 #: Exit status of a worker that received a batch it could not decode.
 EXIT_BAD_BATCH = 3
-#: A busy worker holds a cycle until its oldest sample is this old (see WorkerCore).
-HOLD_NS = 500_000
-#: ... unless this many samples already wait.
-HOLD_BATCH = 64
-#: ... and only when it spent more than this fraction of the recent time computing.
-HOLD_LOAD = 0.5
-_LOAD_GAIN = 0.05  # EWMA gain of the load estimate, per cycle
 
 # Numerical libraries must not start a thread pool per worker: with one worker per
 # core, extra BLAS threads only contend (and cost milliseconds of jitter per call).
@@ -112,14 +108,10 @@ class Assignment:
 class WorkerCore:
     """One worker's logic, sans-I/O.
 
-    A cycle is :meth:`take` for each batch drained, then :meth:`step`. Between
-    them :meth:`wait_ns` says whether to wait a little for more samples first:
-    a batched DDPC step costs a fixed ~0.2 ms plus a few tens of µs per node, so
-    a busy worker that computes every few samples spends most of its time on the
-    fixed part. When the worker was busy more than :data:`HOLD_LOAD` of the
-    recent time and fewer than :data:`HOLD_BATCH` samples wait, it holds the
-    cycle until the oldest waiting sample is :data:`HOLD_NS` old. An idle
-    worker never holds, so light loads keep the shortest cloud time.
+    A cycle is :meth:`take` for each batch drained, then :meth:`step`, which
+    steps the fleet once with every sample taken: a batched DDPC step costs a
+    fixed ~0.2 ms plus a few tens of µs per node, so the samples of a cycle
+    share the fixed part.
 
     Parameters
     ----------
@@ -134,10 +126,6 @@ class WorkerCore:
         self._ack = 0
         self._events: list[Event] = []
         self._samples: list[SampleRecord] = []
-        self._oldest_ns = 0
-        self._idle_since = clock()
-        #: Smoothed fraction of time spent computing (0..1).
-        self.load = 0.0
 
     def take(self, raw: bytes) -> None:
         """Decode one batch from the front: commands applied now, samples kept for :meth:`step`.
@@ -154,8 +142,6 @@ class WorkerCore:
         configures: list[Configure] = []
         for rec in records:
             if type(rec) is SampleRecord:
-                if not self._samples:
-                    self._oldest_ns = rec.t_recv_ns
                 self._samples.append(rec)
                 continue
             if configures and not isinstance(rec, Configure):
@@ -172,19 +158,13 @@ class WorkerCore:
         if configures:
             events += fleet.configure(configures)
 
-    def wait_ns(self, now_ns: int) -> int:
-        """How long to wait for more samples before :meth:`step` (0: step now)."""
-        if not self._samples or len(self._samples) >= HOLD_BATCH or self.load < HOLD_LOAD:
-            return 0
-        return max(0, self._oldest_ns + HOLD_NS - now_ns)
-
     def step(self) -> bytes:
         """Compute the answers to the samples taken; the batch to write back."""
         out: list[bytes] = [pack_event(ev) for ev in self._events]
         self._events = []
         samples, self._samples = self._samples, []
-        t_start = self._clock()
         if samples:
+            t_start = self._clock()
             answers, step_events = self.fleet.step(samples)
             t_done = self._clock()
             out += [pack_event(ev) for ev in step_events]
@@ -207,17 +187,10 @@ class WorkerCore:
                         )
                     )
                 )
-        else:
-            t_done = t_start
-        busy = t_done - t_start
-        span = t_done - self._idle_since
-        if span > 0:
-            self.load += _LOAD_GAIN * (busy / span - self.load)
-        self._idle_since = t_done
         return batch(self._ack, out)
 
     def handle(self, batches: list[bytes]) -> bytes:
-        """:meth:`take` each batch, then :meth:`step` (one cycle without holding)."""
+        """:meth:`take` each batch, then :meth:`step`: one cycle."""
         for raw in batches:
             self.take(raw)
         return self.step()
@@ -252,8 +225,7 @@ def worker_main(conn: Any, index: int) -> None:
     # workers end (it closes their pipes), so a worker ignores SIGINT.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _grow_buffers(conn.fileno())
-    clock = time.monotonic_ns
-    core = WorkerCore(clock)
+    core = WorkerCore(time.monotonic_ns)
     while True:
         try:
             core.take(conn.recv_bytes())
@@ -261,8 +233,6 @@ def worker_main(conn: Any, index: int) -> None:
             while drained < MAX_DRAIN and conn.poll(0):
                 core.take(conn.recv_bytes())
                 drained += 1
-            while (wait := core.wait_ns(clock())) > 0 and conn.poll(wait / 1e9):
-                core.take(conn.recv_bytes())
             out = core.step()
         except (EOFError, OSError):
             return  # the front closed the pipe (shutdown) or died

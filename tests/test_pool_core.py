@@ -367,23 +367,19 @@ def test_shutdown_says_goodbye_to_bound_nodes_only(tmp_path: Path) -> None:
     assert isinstance(opened, Packet) and isinstance(opened.message, Goodbye)
 
 
-def test_a_busy_worker_holds_a_small_batch_an_idle_one_does_not(tmp_path: Path) -> None:
-    from cloud_pool.pool import HOLD_BATCH, HOLD_NS
-
-    rig = Rig(tmp_path, [1])
-    now = [1_000 * MS]
-    core = WorkerCore(lambda: now[0])
-    core.take(batch(1, [pack_command(Configure(1, rig.front.nodes[1].params, Mode.PID, ()))]))
-    core.take(batch(2, [pack_sample(SampleRecord(1, 0, 0, 0.0, 0.1, -1, now[0]))]))
-    assert core.load == 0.0 and core.wait_ns(now[0]) == 0  # idle: compute at once
-    core.load = 0.9  # as after a run of busy cycles
-    assert core.wait_ns(now[0] + 100_000) == HOLD_NS - 100_000
-    assert core.wait_ns(now[0] + HOLD_NS) == 0  # the oldest sample has waited long enough
-    many = [pack_sample(SampleRecord(1, k, 0, 0.0, 0.1, -1, now[0])) for k in range(1, HOLD_BATCH)]
-    core.take(batch(3, many))
-    assert core.wait_ns(now[0]) == 0  # a full batch goes at once
+def test_a_worker_steps_once_per_cycle_with_every_sample_taken(tmp_path: Path) -> None:
+    rig = Rig(tmp_path, [1, 2])
+    core = WorkerCore(lambda: 5)
+    core.take(batch(1, [pack_command(Configure(n, rig.front.nodes[n].params, Mode.PID, ()))
+                        for n in (1, 2)]))  # fmt: skip
+    # Two batches drained in one cycle, node 1 twice: one step, one answer per node.
+    core.take(batch(2, [pack_sample(SampleRecord(1, 0, 0, 0.0, 0.1, -1, 0)),
+                        pack_sample(SampleRecord(2, 0, 0, 0.0, 0.1, -1, 0))]))  # fmt: skip
+    core.take(batch(3, [pack_sample(SampleRecord(1, 1, 0, 0.0, 0.1, -1, 0))]))
     ack, records = decode_to_front(core.step())
-    assert ack == 3 and sum(isinstance(r, Result) for r in records) == 1
+    results = {r.node_id: r for r in records if isinstance(r, Result)}
+    assert ack == 3 and sorted(results) == [1, 2]
+    assert results[1].k == 1 and results[1].skipped == 1 and results[1].collected == 2
 
 
 class ListSink:
