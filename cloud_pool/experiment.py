@@ -656,7 +656,8 @@ def _variation(
     return cvs, float(np.median(cvs)) if cvs else 0.0
 
 
-def _git_revision() -> str:
+def git_revision() -> str:
+    """Short commit of this checkout, and whether it has uncommitted changes."""
     repo = Path(__file__).resolve().parents[1]
     try:
         git = ["git", "-C", str(repo)]
@@ -677,8 +678,13 @@ def results_markdown(
     elapsed_s: float,
     load: tuple[float, float],
     figures: Sequence[Path],
+    revision: str,
 ) -> str:
-    """``results.md``: set-up, delay table, controller tables, claims, figures, failures."""
+    """``results.md``: set-up, delay table, controller tables, claims, figures, failures.
+
+    ``revision`` is the code's commit as :func:`git_revision` saw it before the run wrote
+    anything (afterwards the run's own outputs would mark the tree as changed).
+    """
     labels = [c.label for c in CONDITIONS]
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     step_at = round(STEP_AT * duration, 1)
@@ -687,7 +693,7 @@ def results_markdown(
         "",
         f"Produced by `{command}` on {now} ({platform.node()}, {os.cpu_count()} CPUs, load "
         f"average {load[0]:.1f} at the start and {load[1]:.1f} at the end; commit "
-        f"{_git_revision()}), in {elapsed_s / 60:.1f} minutes. Every number below comes from "
+        f"{revision}), in {elapsed_s / 60:.1f} minutes. Every number below comes from "
         "this run: the recordings in `runs/*/recording.rrd`, read back with "
         "`telemetry.analyze`; every node's figures are in `results.json`.",
         "",
@@ -856,6 +862,7 @@ def run_experiment(args: argparse.Namespace) -> int:
     )
     profiles = QUICK_PROFILES if args.quick else CONTROL_PROFILES
     out: Path = args.out
+    revision = git_revision()  # before any output lands in the tree
     out.mkdir(parents=True, exist_ok=True)
     command = f"dpccs experiment paper --out {out} --seeds {seeds} --duration {duration:g}"
     command += " --quick" if args.quick else ""
@@ -880,6 +887,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         elapsed_s=time.monotonic() - started,
         load=(load_start, os.getloadavg()[0]),
         figures=figures,
+        revision=revision,
     )
     (out / "results.md").write_text(text, encoding="utf-8")
     rows = []
