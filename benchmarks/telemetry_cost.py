@@ -169,7 +169,9 @@ def _record_build_us(n: int = 20_000) -> float:
 def _record_from_messages_us(n: int = 20_000) -> float:
     """Caller-thread time of ``ExchangeRecord.from_messages`` (what the pool calls)."""
     sample = Sample(7, 123, 0.1, 0.2, 9_000, 2, 3, 40, 1_000, Mode.DDPC, Source.FRESH)
-    control = Control(7, 123, 456, 789, Mode.DDPC, False, tuple(0.1 * i for i in range(HORIZON)))
+    control = Control(
+        7, 123, 456, 789, Mode.DDPC, False, 0.2, tuple(0.1 * i for i in range(HORIZON))
+    )
     t0 = time.thread_time()
     for k in range(n):
         ExchangeRecord.from_messages(
@@ -249,7 +251,7 @@ def measure(nodes: int, rate_hz: float, seconds: float, flush_interval_s: float 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; prints the figures (``--json``: one object)."""
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
-    parser.add_argument("--nodes", type=int, default=100)
+    parser.add_argument("--nodes", type=int, default=100, help="simulated nodes (default: 100)")
     parser.add_argument("--rate", type=float, default=50.0, help="samples per second per node")
     parser.add_argument("--seconds", type=float, default=30.0, help="length of each run")
     parser.add_argument(
