@@ -886,34 +886,55 @@ class BatchedDdpc:
         bad = ~(np.isfinite(uu).all(axis=1) & np.isfinite(yy).all(axis=1))
         if bad.any():
             raise ValueError(f"non-finite sample for plants {idx[bad].tolist()}")
+        self._push_unchecked(idx, np.concatenate((yy, uu), axis=1), every=plants is None)
+
+    def _push_unchecked(self, idx: IndexArray, sample: FloatArray, every: bool = False) -> None:
+        """:meth:`push` without its checks, for a caller that has made them (the fleet).
+
+        ``idx`` holds distinct plant indices in range, ``sample`` the finite ``(K, p + m)``
+        rows ``[y(k), u(k)]``; ``every`` says ``idx`` is ``0 .. B-1`` in order.
+        """
+        d = self._dims
         cap = self._cap
-        full = self._count[idx] == cap
-        c_out = self._gather(idx[full], self._pos[idx[full]], self._layout)
-        sample = np.concatenate((yy, uu), axis=1)
-        self._buf[idx, self._pos[idx]] = sample
-        self._buf[idx, self._pos[idx] + cap] = sample
-        self._pos[idx] = (self._pos[idx] + 1) % cap
-        self._count[idx] = np.minimum(self._count[idx] + 1, cap)
+        pos = self._pos[idx]
+        count = self._count[idx]
+        full = count == cap
+        filled: IndexArray | None = None
+        if full.all():  # the steady state: every window slides
+            upd, pos_out = idx, pos
+        else:
+            upd, pos_out = idx[full], pos[full]
+            count = np.minimum(count + 1, cap)
+            self._count[idx] = count
+            filled = idx[~full & (count == cap)]
+        c_out = self._gather(upd, pos_out, self._layout)
+        self._buf[idx, pos] = sample
+        self._buf[idx, pos + cap] = sample
+        pos += 1
+        pos[pos == cap] = 0
+        self._pos[idx] = pos
         self._stale[idx] = True
-        # Plants still filling need no Gram; one that just filled gets it built exactly.
-        for b in idx[~full & (self._count[idx] == cap)]:
-            # Phase b % refresh_every staggers later refreshes of plants that filled together.
-            self._refresh(int(b), since=int(b) % self._refresh_every)
-        upd = idx[full]
-        c_in = self._gather(upd, self._pos[upd] + cap - 2 * d.n, self._layout)
+        if filled is not None:
+            # Plants still filling need no Gram; one that just filled gets it built exactly.
+            for b in filled:
+                # Phase b % refresh_every staggers later refreshes of plants that filled together.
+                self._refresh(int(b), since=int(b) % self._refresh_every)
+            pos = pos[full]
+        c_in = self._gather(upd, pos + cap - 2 * d.n, self._layout)
+        whole = every and upd.size == self._b
         for s in range(0, upd.size, d.chunk):
             # With every plant in natural order, slices avoid gather/scatter copies.
-            every = plants is None and upd.size == self._b
-            sel: slice | IndexArray = slice(s, s + d.chunk) if every else upd[s : s + d.chunk]
+            sel: slice | IndexArray = slice(s, s + d.chunk) if whole else upd[s : s + d.chunk]
             self._gram[sel] += _rank2(c_in[s : s + d.chunk], c_out[s : s + d.chunk])
-        self._since_refresh[upd] += 1
+        since = self._since_refresh[upd] + 1
+        self._since_refresh[upd] = since
         trace = self._diag[upd, : d.n_z].sum(axis=1)
-        self._peak_trace[upd] = np.maximum(self._peak_trace[upd], trace)
-        due = (self._since_refresh[upd] >= self._refresh_every) | (
-            trace < _TRACE_DROP * self._peak_trace[upd]
-        )
-        for b in upd[due]:
-            self._refresh(int(b))
+        peak = np.maximum(self._peak_trace[upd], trace)
+        self._peak_trace[upd] = peak
+        due = (since >= self._refresh_every) | (trace < _TRACE_DROP * peak)
+        if due.any():
+            for b in upd[due]:
+                self._refresh(int(b))
 
     def _refresh(self, b: int, since: int = 0) -> None:
         d = self._dims
@@ -940,7 +961,7 @@ class BatchedDdpc:
         run = (
             stale.size > 0
             and stale[-1] - stale[0] == stale.size - 1
-            and bool(np.all(np.diff(stale) == 1))
+            and (stale.size <= 2 or bool(np.all(np.diff(stale) == 1)))
         )
         for s in range(0, stale.size, d.chunk):
             part = stale[s : s + d.chunk]
@@ -993,9 +1014,8 @@ class BatchedDdpc:
         k = idx.size
         self._require_ready(idx)
         r = _stack_reference(r_f, d, k)
-        if u_last is None:
-            last = self._buf[idx, self._pos[idx] + self._cap - 1, d.p :]
-        else:
+        last: FloatArray | None = None
+        if u_last is not None:
             last = self._rows(u_last, k, d.m, "u_last")
             if not np.all(np.isfinite(last)):
                 raise ValueError("u_last must be finite")
@@ -1021,8 +1041,31 @@ class BatchedDdpc:
                 nc = nc.astype(np.intp)
         elif n_committed is not None:
             raise ValueError("n_committed given without committed")
+        return self._compute_unchecked(idx, r, c, nc, last)
+
+    def _compute_unchecked(
+        self,
+        idx: IndexArray,
+        r: FloatArray,
+        committed: FloatArray | None = None,
+        n_committed: IndexArray | None = None,
+        u_last: FloatArray | None = None,
+    ) -> FloatArray:
+        """:meth:`compute` without its checks, for a caller that has made them (the fleet).
+
+        ``idx`` holds distinct plant indices in range whose windows are full, ``r`` the finite
+        ``(K, N p)`` references stacked like ``y_f``, ``committed`` ``(K, d, m)`` finite with
+        ``n_committed`` ``(K,)`` intp in ``0 .. d`` (or both None), ``u_last`` ``(K, m)`` finite
+        (None: each plant's ``u(k)``).
+        """
+        d = self._dims
+        if u_last is None:
+            u_last = self._buf[idx, self._pos[idx] + self._cap - 1, d.p :]
         self._refresh_predictors(idx)
-        return _control(self._lu[idx], self._lw_wp[idx], r, last, c, nc, d, self._penalty, self._mu)
+        return _control(
+            self._lu[idx], self._lw_wp[idx], r, u_last, committed, n_committed, d, self._penalty,
+            self._mu,
+        )  # fmt: skip
 
     def hankel(self, plant: int) -> HankelMatrices:
         """Hankel matrices of one plant's window.

@@ -418,18 +418,17 @@ class Fleet:
     def _push(block: _Block, entries: list[tuple[int, list[tuple[float, float]]]]) -> None:
         """Push rows into a block, one vectorised call per round (round r: each node's r-th)."""
         depth = max(len(rows) for _, rows in entries)
-        if depth == 1:
-            slots = np.fromiter((slot for slot, _ in entries), dtype=np.intp, count=len(entries))
-            u = np.fromiter((rows[0][0] for _, rows in entries), dtype=np.float64)
-            y = np.fromiter((rows[0][1] for _, rows in entries), dtype=np.float64)
-            block.ddpc.push(u, y, slots)
-            return
         for r in range(depth):
-            part = [(slot, rows[r]) for slot, rows in entries if len(rows) > r]
-            slots = np.array([slot for slot, _ in part], dtype=np.intp)
-            u = np.array([row[0] for _, row in part])
-            y = np.array([row[1] for _, row in part])
-            block.ddpc.push(u, y, slots)
+            part = entries if depth == 1 else [e for e in entries if len(e[1]) > r]
+            slots = np.fromiter((slot for slot, _ in part), dtype=np.intp, count=len(part))
+            # Rows are [y, u], as BatchedDdpc stores them. The fleet's slots are distinct and
+            # its rows finite (admitted, interpolated or cleaned), so the unchecked push is
+            # safe; the one finiteness check left costs one call.
+            sample = np.array([(rows[r][1], rows[r][0]) for _, rows in part], dtype=np.float64)
+            if np.isfinite(sample).all():
+                block.ddpc._push_unchecked(slots, sample)
+            else:
+                block.ddpc.push(sample[:, 1], sample[:, 0], slots)
 
     def _load(self, loads: list[tuple[_Node, list[tuple[float, float]]]]) -> None:
         by_block: dict[int, tuple[_Block, list[tuple[int, list[tuple[float, float]]]]]] = {}
@@ -587,19 +586,20 @@ class Fleet:
                     events.append(Event(node.node_id, rec.k, EventKind.FAILED, Mode.PID, 0.0))
                     seqs[i] = 0.0
         count = len(items)
-        lo = np.fromiter((node.params.u_min for node, _, _ in items), np.float64, count)[:, None]
-        hi = np.fromiter((node.params.u_max for node, _, _ in items), np.float64, count)[:, None]
-        clipped = np.clip(seqs, lo, hi)
-        amplitude = np.fromiter(
-            (node.params.ddpc_dither for node, _, _ in items), np.float64, count
+        # Columns u_min, u_max, dither amplitude: one array, not three (a call costs µs).
+        per_node = np.array(
+            [(n.params.u_min, n.params.u_max, n.params.ddpc_dither) for n, _, _ in items]
         )
+        lo, hi, amplitude = per_node[:, 0:1], per_node[:, 1:2], per_node[:, 2]
+        # np.clip's Python wrapper costs more than the two ufuncs it runs.
+        clipped = np.minimum(np.maximum(seqs, lo), hi)
         dither: np.ndarray | None = None
         if amplitude.any():
             # Element i is for tick k + 1 + i: every sequence agrees on a tick's dither.
             first = np.fromiter((rec.k + 1 for _, rec, _ in items), np.intp, count)
             seeds = np.fromiter((node.node_id for node, _, _ in items), np.intp, count)
             dither = amplitude[:, None] * prbs_rows(first, seeds, seqs.shape[1])
-            rows: list[list[float]] = np.clip(clipped + dither, lo, hi).tolist()
+            rows: list[list[float]] = np.minimum(np.maximum(clipped + dither, lo), hi).tolist()
         else:
             rows = clipped.tolist()
         answers: list[Answer] = []
@@ -639,17 +639,22 @@ class Fleet:
         items: list[tuple[_Node, SampleRecord, int]],
         committed: list[list[float]],
     ) -> np.ndarray:
-        slots = np.fromiter((node.slot for node, _, _ in items), dtype=np.intp, count=len(items))
-        r_f = np.fromiter((node.reference for node, _, _ in items), dtype=np.float64)[:, None]
+        # Every item is a distinct node of this block with a full window, its reference and
+        # committed inputs finite (set_reference and the sent sequences are), so the checks
+        # of BatchedDdpc.compute would only cost time here.
+        count = len(items)
+        horizon = items[0][0].params.horizon
+        slots = np.fromiter((node.slot for node, _, _ in items), dtype=np.intp, count=count)
+        r_f = np.array([[node.reference] * horizon for node, _, _ in items], dtype=np.float64)
         depth = max(len(c) for c in committed)
         if depth == 0:
-            out = block.ddpc.compute(r_f, slots)
+            out = block.ddpc._compute_unchecked(slots, r_f)
         else:
-            fixed = np.zeros((len(items), depth))
+            fixed = np.zeros((count, depth, 1))
             for i, c in enumerate(committed):
-                fixed[i, : len(c)] = c
-            n_fixed = np.array([len(c) for c in committed], dtype=np.intp)
-            out = block.ddpc.compute(r_f, slots, committed=fixed, n_committed=n_fixed)
+                fixed[i, : len(c), 0] = c
+            n_fixed = np.fromiter((len(c) for c in committed), dtype=np.intp, count=count)
+            out = block.ddpc._compute_unchecked(slots, r_f, fixed, n_fixed)
         seqs: np.ndarray = out[:, :, 0]
         return seqs
 
