@@ -21,7 +21,7 @@ import hmac
 import ipaddress
 import math
 import struct
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 MAGIC = b"DP"
@@ -305,8 +305,9 @@ def check_horizon(horizon: int) -> None:
         )
 
 
-def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+def _finite(values: Iterable[float]) -> bool:
+    # map over the C function: no generator frame per value (this runs twice per datagram).
+    return all(map(math.isfinite, values))
 
 
 def _answered_k_ok(k: int, answered_k: int) -> bool:
@@ -326,7 +327,7 @@ def _encode_payload(msg: Message) -> bytes:
             return _HELLO.pack(msg.node_id, msg.internal.pack(), msg.sample_period_us, software)
         case BindReply():
             check_horizon(msg.horizon)
-            if not (_finite(msg.lam) and msg.lam >= 0):
+            if not (math.isfinite(msg.lam) and msg.lam >= 0):
                 raise ValueError("lambda must be finite and non-negative")
             if msg.sample_period_us == 0:
                 raise ValueError("sample period must be positive")
@@ -339,7 +340,7 @@ def _encode_payload(msg: Message) -> bytes:
                 msg.lam,
             )
         case Sample():
-            if not _finite(msg.u, msg.y):
+            if not (math.isfinite(msg.u) and math.isfinite(msg.y)):
                 raise ValueError("u and y must be finite")
             if not _answered_k_ok(msg.k, msg.answered_k):
                 raise ValueError(f"answered_k={msg.answered_k} must be -1 or 0..k (k={msg.k})")
@@ -359,7 +360,7 @@ def _encode_payload(msg: Message) -> bytes:
             )
         case Control():
             check_horizon(len(msg.values))
-            if not _finite(msg.reference, *msg.values):
+            if not (math.isfinite(msg.reference) and _finite(msg.values)):
                 raise ValueError("control values and reference must be finite")
             head = _CONTROL_HEAD.pack(
                 msg.k,
@@ -390,7 +391,7 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
         )
         mode_m = _MODES.get(mode)
         source_m = _SOURCES.get(source)
-        if mode_m is None or source_m is None or not _finite(u, y):
+        if mode_m is None or source_m is None or not (math.isfinite(u) and math.isfinite(y)):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         if not _answered_k_ok(k, answered):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
@@ -398,12 +399,12 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
     if msg_type == MsgType.CONTROL:
         k, t_send, t_recv, t_out, mode, late, horizon, ref = _CONTROL_HEAD.unpack_from(payload)
         mode_m = _MODES.get(mode)
-        if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode_m is None or not _finite(ref):
+        if not 1 <= horizon <= MAX_HORIZON or late > 1 or mode_m is None or not math.isfinite(ref):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         if len(payload) != _CONTROL_HEAD.size + 8 * horizon:
             raise _BadPayload(DropReason.BAD_LENGTH)
         values = struct.unpack_from(f"!{horizon}d", payload, _CONTROL_HEAD.size)
-        if not _finite(*values):
+        if not _finite(values):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         return Control(k, t_send, t_recv, t_out, mode_m, bool(late), ref, values)
     if msg_type == MsgType.HELLO:
@@ -420,7 +421,7 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
         return Hello(node_id, NetTuple.unpack(internal), period, name)
     if msg_type == MsgType.BIND_REPLY:
         mapped, lifetime, horizon, columns, period, lam = _BIND_REPLY.unpack(payload)
-        if not (_finite(lam) and lam >= 0 and 1 <= horizon <= MAX_HORIZON and period > 0):
+        if not (math.isfinite(lam) and lam >= 0 and 1 <= horizon <= MAX_HORIZON and period > 0):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         return BindReply(NetTuple.unpack(mapped), lifetime, horizon, columns, period, lam)
     if msg_type == MsgType.KEEPALIVE:
