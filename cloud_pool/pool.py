@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
 import socket
 import sys
@@ -226,11 +227,16 @@ def worker_main(conn: Any, index: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _grow_buffers(conn.fileno())
     core = WorkerCore(time.monotonic_ns)
+    # Is another batch waiting? One poll object on the pipe's descriptor: Connection.poll
+    # builds a selector per call, which cost about a tenth of a cycle. The Connection
+    # reads whole messages from the descriptor and buffers nothing, so the answers agree.
+    waiting = select.poll()
+    waiting.register(conn.fileno(), select.POLLIN)
     while True:
         try:
             core.take(conn.recv_bytes())
             drained = 1
-            while drained < MAX_DRAIN and conn.poll(0):
+            while drained < MAX_DRAIN and waiting.poll(0):
                 core.take(conn.recv_bytes())
                 drained += 1
             out = core.step()
