@@ -108,6 +108,8 @@ _TRACE_DROP: Final = 1e-3
 # Bytes of scratch per factorisation chunk: the chunk stays in the L2 cache.
 _CHUNK_BYTES: Final = 2 << 20
 
+# Up to this many plants the control law is solved plant by plant (posv) rather than stacked.
+_POSV_PLANTS: Final = 4
 _POTRF = lapack.dpotrf
 _POSV = lapack.dposv
 _SYR2 = scipy.linalg.blas.dsyr2
@@ -325,11 +327,13 @@ def _control(
         free = ~fixed
         mat *= free[:, :, None] & free[:, None, :]
         mat.reshape(k, -1)[:, :: dims.n_u + 1] += fixed
-    if k == 1:
-        # One plant: LAPACK directly, numpy's stacked solve costs ~10 us of wrapping.
-        _, u, info = _POSV(mat[0], g[0], lower=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"control law matrix singular (posv info {info})")
+    if k <= _POSV_PLANTS:
+        # Few plants: LAPACK per plant, numpy's stacked solve costs ~10 us of wrapping.
+        u = np.empty((k, dims.n_u))
+        for i in range(k):
+            _, u[i], info = _POSV(mat[i], g[i], lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"control law matrix singular (posv info {info})")
     else:
         u = np.linalg.solve(mat, g[:, :, None])[:, :, 0]
     return np.asarray(u.reshape(k, dims.n, dims.m), dtype=np.float64)
