@@ -70,7 +70,11 @@ dating a Cholesky factor is ``O(n^2)`` but a sequential loop that numpy runs slo
 updates, ``Lw w_p`` and the control law are single vectorised calls for all plants; only
 ``potrf`` and the small triangular solve (``trsm``) are called per plant, straight into LAPACK on a
 cache-sized scratch block (measured faster than numpy's stacked ``cholesky``/``solve``, which copy
-each matrix column by column). Both classes run the same kernels, so their numbers agree.
+each matrix column by column), and, for up to four plants, the control law's solve (``posv``:
+numpy's stacked solve costs more in wrapping than a few LAPACK calls). Both classes run the same
+kernels, so their numbers agree. The public methods check their arguments; the fleet, which has
+made those checks already, calls unchecked twins (``_push_unchecked``, ``_compute_unchecked``)
+so that a worker cycle with a few due nodes does not pay ``np.unique`` and shape checks.
 """
 
 from __future__ import annotations

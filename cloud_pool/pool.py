@@ -111,8 +111,8 @@ class WorkerCore:
 
     A cycle is :meth:`take` for each batch drained, then :meth:`step`, which
     steps the fleet once with every sample taken: a batched DDPC step costs a
-    fixed ~0.2 ms plus a few tens of µs per node, so the samples of a cycle
-    share the fixed part.
+    fixed ~0.14 ms plus ~20 µs per due node (warm; 2-3 times that running
+    cold), so the samples of a cycle share the fixed part.
 
     Parameters
     ----------
