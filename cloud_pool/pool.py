@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
 import socket
 import sys
@@ -110,8 +111,8 @@ class WorkerCore:
 
     A cycle is :meth:`take` for each batch drained, then :meth:`step`, which
     steps the fleet once with every sample taken: a batched DDPC step costs a
-    fixed ~0.2 ms plus a few tens of µs per node, so the samples of a cycle
-    share the fixed part.
+    fixed ~0.14 ms plus ~20 µs per due node (warm; 2-3 times that running
+    cold), so the samples of a cycle share the fixed part.
 
     Parameters
     ----------
@@ -226,11 +227,16 @@ def worker_main(conn: Any, index: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _grow_buffers(conn.fileno())
     core = WorkerCore(time.monotonic_ns)
+    # Is another batch waiting? One poll object on the pipe's descriptor: Connection.poll
+    # builds a selector per call, which cost about a tenth of a cycle. The Connection
+    # reads whole messages from the descriptor and buffers nothing, so the answers agree.
+    waiting = select.poll()
+    waiting.register(conn.fileno(), select.POLLIN)
     while True:
         try:
             core.take(conn.recv_bytes())
             drained = 1
-            while drained < MAX_DRAIN and conn.poll(0):
+            while drained < MAX_DRAIN and waiting.poll(0):
                 core.take(conn.recv_bytes())
                 drained += 1
             out = core.step()
