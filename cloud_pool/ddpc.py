@@ -73,7 +73,7 @@ cache-sized scratch block (measured faster than numpy's stacked ``cholesky``/``s
 each matrix column by column), and, for up to four plants, the control law's solve (``posv``:
 numpy's stacked solve costs more in wrapping than a few LAPACK calls). Both classes run the same
 kernels, so their numbers agree. The public methods check their arguments; the fleet, which has
-made those checks already, calls unchecked twins (``_push_unchecked``, ``_compute_unchecked``)
+made those checks already, calls unchecked twins (``push_unchecked``, ``compute_unchecked``)
 so that a worker cycle with a few due nodes does not pay ``np.unique`` and shape checks.
 """
 
@@ -894,9 +894,9 @@ class BatchedDdpc:
         bad = ~(np.isfinite(uu).all(axis=1) & np.isfinite(yy).all(axis=1))
         if bad.any():
             raise ValueError(f"non-finite sample for plants {idx[bad].tolist()}")
-        self._push_unchecked(idx, np.concatenate((yy, uu), axis=1), every=plants is None)
+        self.push_unchecked(idx, np.concatenate((yy, uu), axis=1), every=plants is None)
 
-    def _push_unchecked(self, idx: IndexArray, sample: FloatArray, every: bool = False) -> None:
+    def push_unchecked(self, idx: IndexArray, sample: FloatArray, every: bool = False) -> None:
         """:meth:`push` without its checks, for a caller that has made them (the fleet).
 
         ``idx`` holds distinct plant indices in range, ``sample`` the finite ``(K, p + m)``
@@ -1049,9 +1049,9 @@ class BatchedDdpc:
                 nc = nc.astype(np.intp)
         elif n_committed is not None:
             raise ValueError("n_committed given without committed")
-        return self._compute_unchecked(idx, r, c, nc, last)
+        return self.compute_unchecked(idx, r, c, nc, last)
 
-    def _compute_unchecked(
+    def compute_unchecked(
         self,
         idx: IndexArray,
         r: FloatArray,

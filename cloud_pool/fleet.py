@@ -426,7 +426,7 @@ class Fleet:
             # safe; the one finiteness check left costs one call.
             sample = np.array([(rows[r][1], rows[r][0]) for _, rows in part], dtype=np.float64)
             if np.isfinite(sample).all():
-                block.ddpc._push_unchecked(slots, sample)
+                block.ddpc.push_unchecked(slots, sample)
             else:
                 block.ddpc.push(sample[:, 1], sample[:, 0], slots)
 
@@ -648,13 +648,13 @@ class Fleet:
         r_f = np.array([[node.reference] * horizon for node, _, _ in items], dtype=np.float64)
         depth = max(len(c) for c in committed)
         if depth == 0:
-            out = block.ddpc._compute_unchecked(slots, r_f)
+            out = block.ddpc.compute_unchecked(slots, r_f)
         else:
             fixed = np.zeros((count, depth, 1))
             for i, c in enumerate(committed):
                 fixed[i, : len(c), 0] = c
             n_fixed = np.fromiter((len(c) for c in committed), dtype=np.intp, count=count)
-            out = block.ddpc._compute_unchecked(slots, r_f, fixed, n_fixed)
+            out = block.ddpc.compute_unchecked(slots, r_f, fixed, n_fixed)
         seqs: np.ndarray = out[:, :, 0]
         return seqs
 
