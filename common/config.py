@@ -489,6 +489,7 @@ _ID = _Int(0, _U32)
 _PERIOD = _Float(0.001, 10.0)
 _GAIN = _Float(0.0, 1e6)  # non-negative, as common.pid.PidParams requires
 _ANGLE = _Float(-math.pi, math.pi, text="number in [-π, π]")
+_DITHER = _Float(0.0, math.pi, text="number in [0, π]")
 _FILTER_N = _Float(0.0, 1000.0, lo_open=True)
 _REFERENCE = _Float()
 
@@ -873,7 +874,7 @@ class NodeConfig:
     dither_rad: float = field(
         default=defaults.BOOTSTRAP_DITHER_RAD,
         metadata=_meta(
-            _Float(0.0, math.pi, text="number in [0, π]"),
+            _DITHER,
             "Amplitude of the excitation added during PID bootstrap (rad); "
             "below half of u_max_rad − u_min_rad.",
         ),
@@ -881,7 +882,7 @@ class NodeConfig:
     ddpc_dither_rad: float = field(
         default=defaults.DDPC_DITHER_RAD,
         metadata=_meta(
-            _Float(0.0, math.pi, text="number in [0, π]"),
+            _DITHER,
             "Amplitude of the excitation added during DDPC (rad), so the sliding window "
             "stays exciting at rest; below half of u_max_rad − u_min_rad.",
         ),
