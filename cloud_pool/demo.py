@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from cloud_pool import ctl
+from common import defaults
 from common.compensator import CompensatorPolicy
 from common.plant import BallBeam, load_plant
 from common.wan import PROFILES
@@ -73,13 +74,12 @@ DDPC_SHARE_LIMIT = 0.5
 FIRST_REFERENCES_M = (0.20, 0.25, 0.15)
 SECOND_REFERENCES_M = (0.25, 0.20, 0.20)
 
-#: DDPC settings of every node (cloud.toml [[nodes]]): 2N + j - 1 = 139 samples,
-#: 2.8 s of PID at Ts = 20 ms. lambda weighs u (rad) against y (m): the project's
-#: default 0.1 leaves the DDPC almost passive on this plant (errors of centimetres
-#: after 30 s); 1e-3 with N = 20 settles a 5 cm step in about 3 s
-#: (docs/demo.md, "Why these settings").
-HORIZON_N = 20
-COLUMNS_J = 100
+#: DDPC settings of every node (cloud.toml [[nodes]]): the project's N and j,
+#: 2N + j - 1 = 139 samples, 2.8 s of PID at Ts = 20 ms. lambda weighs u (rad)
+#: against y (m); 1e-3 (the default is 1e-4) settles a 5 cm step in about 3 s with
+#: less input activity (docs/demo.md, "Why these settings").
+HORIZON_N = defaults.HORIZON_N
+COLUMNS_J = defaults.WINDOW_J
 LAMBDA = 1e-3
 #: PRBS excitation added by the pool during the PID bootstrap (rad): without it
 #: closed-loop data do not determine Lu and the pool refuses to switch.

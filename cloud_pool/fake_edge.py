@@ -610,12 +610,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, len(ids) + 256), hard))
     specs = [FakeNodeSpec.from_config(by_id[i], dataclasses.replace(plant, seed=i)) for i in ids]
     fleet = FakeEdgeFleet(specs, cloud)
-    try:
+    try:  # only the import: an ImportError from inside the run must not start it again
         import uvloop
-
-        uvloop.run(_run(fleet, args.duration, args.rebind_at))
     except ImportError:
         asyncio.run(_run(fleet, args.duration, args.rebind_at))
+    else:
+        uvloop.run(_run(fleet, args.duration, args.rebind_at))
     summaries = fleet.summary()
     if args.json:
         print(json.dumps({"nodes": [dataclasses.asdict(s) for s in summaries]}))

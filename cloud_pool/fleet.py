@@ -106,7 +106,6 @@ class _Node:
         "count",
         "dt",
         "frozen",
-        "key",
         "last_k",
         "last_u",
         "last_y",
@@ -126,7 +125,6 @@ class _Node:
     def __init__(self, node_id: int, params: NodeParams, block: _Block, slot: int) -> None:
         self.node_id = node_id
         self.params = params
-        self.key = group_key(params)
         self.block = block
         self.slot = slot
         self.window = params.window
@@ -293,6 +291,9 @@ class Fleet:
             node.auto = False
             was = node.mode
             node.mode, node.blending = Mode.PID, False
+            # A resume on the kept predictor would switch back to DDPC by itself.
+            node.frozen = None
+            node.recent.clear()
             if was is Mode.DDPC:
                 # The PID takes over from the input applied last (it was not tracked
                 # sample by sample while DDPC ran: that would cost every node every step).
@@ -530,7 +531,11 @@ class Fleet:
                 committed=np.array(committed)[:, None] if committed else None,
             )[:, 0]
         except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+            # Back to PID until the fresh window is full and passes the switch check.
             node.frozen = None
+            node.recent.clear()
+            node.mode = Mode.PID
+            node.pid.track(rec.u, node.reference, rec.y)
             events.append(Event(node.node_id, rec.k, EventKind.FAILED, Mode.PID, 0.0))
             return self._pid_answer(node, rec, skipped)
         if node.mode is not Mode.DDPC:

@@ -457,16 +457,17 @@ def decode_to_front(raw: bytes) -> tuple[int, list[ToFront]]:
 class Outbox:
     """The front's queue towards one worker: pending samples, ordered commands, credit.
 
-    The front must never block on a worker's pipe (a slow worker would stall
-    every node). So it writes a batch only while the bytes and batches the
-    worker has not yet acknowledged stay under ``max_bytes`` and
-    ``max_batches``, well inside the socket pair's buffer, so a write never
-    blocks. Meanwhile samples wait here. Every sample is kept (the worker
-    needs each one's data: the Hankel window must hold consecutive samples)
-    but at most ``max_per_node`` per node: older ones could not even fit the
-    node's window, so the oldest is dropped and counted (:attr:`dropped`).
-    Which samples get an answer is the worker's choice (the newest per node).
-    Commands keep their order and go before the samples of the same batch.
+    The front must never block on a worker's pipe (a slow worker would stall every node). So
+    it starts a batch only while the bytes and batches the worker has not yet acknowledged
+    stay under ``max_bytes`` and ``max_batches``, well inside the socket pair's buffer.
+    Commands are limited to the room left; a batch's samples are not (every waiting one
+    goes), so after a long stall one batch can exceed ``max_bytes``, bounded by
+    ``max_per_node`` samples per node. Meanwhile samples wait here. Every sample is kept
+    (the worker needs each one's data: the Hankel window must hold consecutive samples) but
+    at most ``max_per_node`` per node: older ones could not even fit the node's window, so
+    the oldest is dropped and counted (:attr:`dropped`). Which samples get an answer is the
+    worker's choice (the newest per node). Commands keep their order and go before the
+    samples of the same batch.
 
     Parameters
     ----------

@@ -232,8 +232,9 @@ class Supervisor:
         self._loop.add_reader(proc.sentinel, self._ended, index)
         # uvloop (libuv) makes a watched descriptor non-blocking; the Connection's framing
         # needs blocking I/O (a large batch is read in several pieces). Reads happen only
-        # once the fd is readable and writes stay inside the outbox credit, so nothing
-        # blocks for longer than the peer takes to finish the batch it is writing.
+        # once the fd is readable and writes start inside the outbox credit (a batch after
+        # a long stall can exceed it: see Outbox), so a write blocks at most while the
+        # worker drains what it was sent.
         os.set_blocking(proc.fd, True)
         os.set_blocking(proc.sentinel, True)
         log.info("worker %d started (pid %d)", index, proc.pid)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import dataclasses
 import os
@@ -10,9 +11,9 @@ import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from cloud_pool import ctl
 from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec
@@ -114,6 +115,45 @@ def write_config(
 
 # --- a running pool ---------------------------------------------------------------------------
 
+
+T = TypeVar("T")
+
+
+async def poll(fetch: Callable[[], T], until: Callable[[T], bool], timeout: float, what: str) -> T:
+    """Call ``fetch`` (in a thread: it blocks) every 0.1 s until ``until`` holds.
+
+    Raises
+    ------
+    AssertionError
+        Not within ``timeout`` seconds, with the last value fetched.
+    """
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while True:
+        value = await asyncio.to_thread(fetch)
+        if until(value):
+            return value
+        if loop.time() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {value}")
+        await asyncio.sleep(0.1)
+
+
+def pool_status(control_socket: Path) -> dict[str, Any]:
+    """``dpccs-ctl status --json``, through the library call the CLI makes."""
+    answer = ctl.request(control_socket, {"cmd": "status"})
+    assert answer["ok"], answer
+    result = answer["result"]
+    assert isinstance(result, dict)
+    return result
+
+
+def status_line(status: dict[str, Any], node_id: int) -> dict[str, Any]:
+    """One node's line of a status (exactly one must exist)."""
+    (line,) = [n for n in status["nodes"] if n["node"] == node_id]
+    assert isinstance(line, dict)
+    return line
+
+
 #: The plant the pool tests' fake edges simulate (a 5 ms RK4 step: cheap, still accurate).
 PLANT = BallBeamParams(substep=0.005)
 
@@ -134,17 +174,11 @@ class Pool:
 
     def status(self) -> dict[str, Any]:
         """``dpccs-ctl status`` as JSON."""
-        answer = ctl.request(self.socket, {"cmd": "status"})
-        assert answer["ok"], answer
-        result = answer["result"]
-        assert isinstance(result, dict)
-        return result
+        return pool_status(self.socket)
 
     def node(self, node_id: int) -> dict[str, Any]:
         """One node's line of the status."""
-        (line,) = [n for n in self.status()["nodes"] if n["node"] == node_id]
-        assert isinstance(line, dict)
-        return line
+        return status_line(self.status(), node_id)
 
     def workers_alive(self) -> bool:
         """Whether every worker process is up (samples sent before are not answered)."""

@@ -151,6 +151,39 @@ def test_long_gap_in_ddpc_resumes_on_the_kept_predictor() -> None:
     assert all(0.1 < a.sample.y < 0.3 for a in answers)
 
 
+def _resuming() -> Loop:
+    """A node in DDPC, silent for a long gap, back for N + 2 samples: DDPC on the kept predictor."""
+    loop = _to_ddpc([1])
+    loop.run(POLICY.max_gap + 20, ids=[])
+    loop.run(PARAMS.horizon + 2)
+    assert loop.answers[1][-1].mode is Mode.DDPC and loop.fleet.collected(1) < WINDOW
+    return loop
+
+
+def test_pid_by_hand_while_resuming_stays_pid() -> None:
+    loop = _resuming()
+    loop.fleet.set_mode(1, Mode.PID)
+    before = len(loop.events)
+    answers = loop.run(WINDOW + 5)
+    assert {a.mode for a in answers} == {Mode.PID}
+    assert EventKind.RESUMED not in [e.kind for e in loop.events[before:]]
+
+
+def test_a_failing_resume_falls_back_to_pid_until_the_window_is_full(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    loop = _resuming()
+
+    def failing(*args: object, **kwargs: object) -> np.ndarray:
+        raise np.linalg.LinAlgError("singular")
+
+    monkeypatch.setattr(fleet_module, "control_law", failing)
+    answers = loop.run(3)
+    assert [a.mode for a in answers] == [Mode.PID] * 3
+    assert loop.fleet.mode(1) is Mode.PID
+    assert EventKind.FAILED in [e.kind for e in loop.events[-3:]]
+
+
 def test_long_gap_in_bootstrap_restarts_it() -> None:
     loop = Loop(_fleet(1), [1])
     loop.run(20)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from pool_config import BIN, Pool, in_ddpc, serve_pool, write_config
+from pool_config import BIN, Pool, in_ddpc, poll, serve_pool, write_config
 
 from cloud_pool.fake_edge import FakeEdgeFleet, NodeRecord, quantile
 from common.protocol import Direction, Mode, NetTuple, Source, seal
@@ -211,8 +211,12 @@ def test_flood_of_unauthenticated_and_replayed_datagrams_changes_nothing(pool: P
             await asyncio.sleep(0.001)
         flood.close()
         k1 = fleet.nodes[32].k
-        await fleet.run_ticks(32, 25, timeout=20)  # let the last datagrams be counted
-        after = (await asyncio.to_thread(pool.status))["drops"]
+
+        def counted(drops: dict[str, int]) -> bool:  # by the pool, or lost in the kernel
+            seen = sum(drops[r] - before[r] for r in drops)
+            return seen + _kernel_drops(pool.cloud.port) - kernel_before >= 60_000
+
+        after = await poll(lambda: pool.status()["drops"], counted, 20, "the flood's drops")
         kernel = _kernel_drops(pool.cloud.port) - kernel_before
         await fleet.stop()
         return fleet, k0, k1, before, after, kernel
@@ -299,15 +303,10 @@ def test_bind_expires_after_lifetime_is_renewed_by_traffic_and_a_return_resumes_
     node = 36
 
     async def poll_status(predicate: Any, timeout: float) -> dict[str, Any]:
-        async with asyncio.timeout(timeout):
-            while True:
-                line = await asyncio.to_thread(pool.node, node)
-                if predicate(line):
-                    return line
-                await asyncio.sleep(0.1)
+        return await poll(lambda: pool.node(node), predicate, timeout, f"node {node}'s status")
 
     async def scenario() -> tuple[
-        FakeEdgeFleet, dict[str, Any], dict[str, Any], int, int, int, int
+        FakeEdgeFleet, dict[str, Any], dict[str, Any], dict[str, Any], int, int, int, int
     ]:
         fleet = pool.fleet([node])
         await fleet.start()

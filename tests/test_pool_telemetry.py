@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pytest
-from pool_config import Pool, in_ddpc, serve_pool, write_config
+from pool_config import Pool, in_ddpc, serve_pool, status_line, write_config
 
 from cloud_pool.fake_edge import FakeEdgeFleet, NodeRecord
 from cloud_pool.front import TelemetryTap
@@ -79,9 +79,7 @@ class Served:
     summary: dict[str, Any] | None  # the sink's final counters (exit summary), if any
 
     def node(self, node_id: int) -> dict[str, Any]:
-        line = next(n for n in self.status["nodes"] if n["node"] == node_id)
-        assert isinstance(line, dict)
-        return line
+        return status_line(self.status, node_id)
 
 
 def _sent(fleet: FakeEdgeFleet, node_id: int, silent: range) -> npt.NDArray[np.int64]:

@@ -48,9 +48,8 @@ from netns import (
     Process,
     Topology,
 )
-from pool_config import write_config
+from pool_config import poll, pool_status, status_line, write_config
 
-from cloud_pool import ctl
 from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec
 from common.config import CloudConfig, load_cloud_config
 from common.plant import BallBeamParams
@@ -58,7 +57,6 @@ from common.protocol import Mode, NetTuple, Source
 
 pytestmark = pytest.mark.netns
 
-T = TypeVar("T")
 
 BIN = Path(sys.executable).parent
 HORIZON = 20
@@ -80,6 +78,9 @@ base = "paper-beijing-17h"
 description = "paper-beijing-17h delays only (loss: the NAT's nft rule)"
 loss = { rate = 0.0 }
 """
+
+
+T = TypeVar("T")
 
 
 def _ci() -> bool:
@@ -113,17 +114,10 @@ class Lab:
         return self.config.pool.control_socket
 
     def status(self) -> dict[str, Any]:
-        """``dpccs-ctl status --json``, through the library call the CLI makes."""
-        answer = ctl.request(self.control_socket, {"cmd": "status"})
-        assert answer["ok"], answer
-        result = answer["result"]
-        assert isinstance(result, dict)
-        return result
+        return pool_status(self.control_socket)
 
     def node(self, node_id: int) -> dict[str, Any]:
-        (line,) = [n for n in self.status()["nodes"] if n["node"] == node_id]
-        assert isinstance(line, dict)
-        return line
+        return status_line(self.status(), node_id)
 
     def ctl_cli_status(self) -> dict[str, Any]:
         """``dpccs-ctl status --json`` as an operator runs it."""
@@ -233,25 +227,6 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Lab]:
 
 
 # --- helpers ---------------------------------------------------------------------------------
-
-
-async def poll(fetch: Callable[[], T], until: Callable[[T], bool], timeout: float, what: str) -> T:
-    """Call ``fetch`` (in a thread: it blocks) every 0.1 s until ``until`` holds.
-
-    Raises
-    ------
-    AssertionError
-        Not within ``timeout`` seconds, with the last value fetched.
-    """
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while True:
-        value = await asyncio.to_thread(fetch)
-        if until(value):
-            return value
-        if loop.time() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {value}")
-        await asyncio.sleep(0.1)
 
 
 def in_ddpc(fleet: FakeEdgeFleet, node_id: int, ticks: int) -> bool:

@@ -561,6 +561,8 @@ def test_relay_maps_delays_and_rebinds_real_udp(
             ) as relay:
                 inside = relay.inside_address
                 rtts = [await exchange(loop, client, inside, b"%d" % i) for i in range(10)]
+                # A lower bound only: the relay holds each packet at least the profile's
+                # minimum delay; a slow machine can lengthen a round trip, never shorten it.
                 assert min(rtts) >= floor
                 first = echo.sources[-1]
                 assert first != me and first.host == "127.0.0.2"
@@ -582,6 +584,8 @@ def test_relay_maps_delays_and_rebinds_real_udp(
                 assert (stats.napt.created, stats.napt.rebound) == (2, 1)
                 assert stats.uplink.sent == stats.uplink.delivered == 11
                 assert stats.downlink.sent == 12 and stats.downlink.delivered == 12
+                # The delays the relay's model drew for its packets (not measured time):
+                # none may fall below the profile's floor.
                 assert stats.uplink.delay.min_ms is not None
                 assert stats.uplink.delay.min_ms >= profile.uplink.delay.min_s * 1000
                 (flow,) = stats.flows
