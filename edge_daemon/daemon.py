@@ -190,9 +190,7 @@ def _open_uplink(config: EdgeConfig) -> socket.socket:
     return sock
 
 
-def build_core(
-    config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: int, software: str = SOFTWARE
-) -> EdgeCore:
+def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: int) -> EdgeCore:
     """The plant's :class:`EdgeCore` as the configuration describes it."""
     limits = config.actuator.limits()
     session = EdgeSession(
@@ -203,7 +201,7 @@ def build_core(
         internal=internal,
         sample_period_us=config.sample_period_ns // 1000,
         counter_epoch=epoch,
-        software=software,
+        software=SOFTWARE,
         hello_interval_s=config.session.hello_interval_s,
         retry_s=config.session.hello_retry_s,
         retry_max_s=config.session.hello_retry_max_s,

@@ -164,11 +164,6 @@ class DriveSampler:
         """Consecutive closed ticks without a fresh answer."""
         return self._misses
 
-    @property
-    def waiting(self) -> bool:
-        """Whether a tick's request is open (its answer neither arrived nor timed out)."""
-        return self._open is not None and self._answer is None
-
     def request(self, k: int) -> Ping | Safe:
         """Open tick ``k``: the frame asking for ``y(k)``."""
         seq = (2 * k) % SEQ_MODULUS
