@@ -12,8 +12,9 @@ is passed to the daemon (``auto``: uvloop when installed).
   at the end of the window, in KiB (the target's figure). As extras, PSS (shared
   pages divided among the processes mapping them, e.g. ``libpython``) and USS
   (pages of this process alone) from ``/proc/PID/smaps_rollup``.
-* CPU: ``utime + stime`` of the daemon from ``/proc/PID/stat`` over the
-  window, divided by the window's wall time: the share of one core.
+* CPU: the daemon's time on a CPU (user and system) from
+  ``/proc/PID/schedstat`` (nanoseconds) over the window, divided by the
+  window's wall time: the share of one core.
 * Tick jitter: the daemon's own histogram of tick lateness (wake-up minus
   deadline, 10 µs bins), over the whole run, from its ``stats`` line.
 
@@ -69,10 +70,9 @@ HORIZON = 10
 TS = 0.02
 
 
-def _cpu_ticks(pid: int) -> int:
-    # Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])
+def _cpu_seconds(pid: int) -> float:
+    # The scheduler's own account of the time on CPU (ns), not the 10 ms ticks of /proc/PID/stat.
+    return int(Path(f"/proc/{pid}/schedstat").read_text().split()[0]) / 1e9
 
 
 def _memory_kib(pid: int) -> dict[str, int]:
@@ -155,9 +155,9 @@ async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dic
                 stderr=subprocess.PIPE,
             )
             await _wait_ready(notify, daemon)
-            cpu0, wall0 = _cpu_ticks(daemon.pid), time.monotonic()
+            cpu0, wall0 = _cpu_seconds(daemon.pid), time.monotonic()
             await asyncio.sleep(duration)  # the measured window, not a synchronisation
-            cpu1, wall1 = _cpu_ticks(daemon.pid), time.monotonic()
+            cpu1, wall1 = _cpu_seconds(daemon.pid), time.monotonic()
             memory = _memory_kib(daemon.pid)
             daemon.send_signal(signal.SIGTERM)
             _, err = await asyncio.wait_for(daemon.communicate(), 30.0)
@@ -173,7 +173,7 @@ async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dic
     (line,) = [ln for ln in err.decode().splitlines() if " stats {" in ln]
     stats = json.loads(line[line.index("{") :])
     jitter, rtt, measured = stats["jitter"], stats["serial_rtt"], stats["measurements"]
-    cpu_percent = 100.0 * (cpu1 - cpu0) / os.sysconf("SC_CLK_TCK") / (wall1 - wall0)
+    cpu_percent = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
     result: dict[str, object] = {
         "duration_s": round(wall1 - wall0, 3),
         "period_s": stats["period_s"],

@@ -7,13 +7,19 @@ drive) and :class:`~edge_daemon.ticker.TickSchedule` (which tick is due, its
 lateness, skipped ticks). The adapters are
 :class:`~edge_daemon.timer.PeriodicTimer` (the tick's wake-up),
 :class:`~edge_daemon.drive.DriveLink` (the serial port),
-:class:`~edge_daemon.notify.Notifier` (sd_notify) and one connected UDP socket.
+:class:`~edge_daemon.uplink.Uplink` (the cloud's UDP socket) and
+:class:`~edge_daemon.notify.Notifier` (sd_notify).
 
-Per tick (``docs/edge.md`` has the whole story)::
+Per tick, all in the timer's callback (``docs/edge.md`` has the whole story)::
 
-    timer ─▶ watchdog ping, reopen the port if due, session timers,
-             PING(2k) ─▶ drive ... REPORT(2k) or serial.timeout_s
-    answer ─▶ EdgeCore.tick(k, y) ─▶ COMMAND(2k+1, u) ─▶ sample(s) to the cloud
+    timer ─▶ watchdog ping, reopen the port if due, read what the port holds,
+             session timers, PING(2k) ─▶ drive, wait for REPORT(2k) (serial.timeout_s)
+    answer ─▶ read the cloud's datagrams ─▶ EdgeCore.tick(k, y)
+           ─▶ COMMAND(2k+1, u) ─▶ sample(s) to the cloud
+
+The event loop watches only the timer and the signals: the drive's answer is
+awaited inside the tick, and the cloud's datagrams are read at the tick with
+the kernel's arrival stamps, so a tick costs two wake-ups, not four.
 
 Signals: SIGTERM and SIGINT stop (the configured safe angle, then SAFE, to the
 drive; GOODBYE to the cloud; ``STOPPING=1``; exit 0); SIGUSR1 logs a
@@ -32,13 +38,11 @@ import contextlib
 import ctypes
 import dataclasses
 import gc
-import ipaddress
 import json
 import logging
 import math
 import os
 import signal
-import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -57,6 +61,7 @@ from edge_daemon.notify import Notifier
 from edge_daemon.sampling import DriveSampler, Histogram, ReadingKind
 from edge_daemon.ticker import Tick, TickSchedule
 from edge_daemon.timer import PeriodicTimer
+from edge_daemon.uplink import Uplink, UplinkError
 
 _log = logging.getLogger("dpccs.edge")
 #: Stats lines go out whatever the log level (they are asked for: SIGUSR1, exit).
@@ -70,8 +75,6 @@ STATUS_INTERVAL_S = 1.0
 SAFE_CONFIRM_S = 0.25
 #: Warn once if the drive has not answered this long after start.
 DRIVE_SILENT_WARNING_S = 5.0
-#: Largest datagram read whole from the cloud socket (the protocol's are at most 1200).
-UDP_RECEIVE_BYTES = 4096
 #: Mode-switch log lines per minute; the rest are counted (samples carry every switch).
 SWITCH_LOG_PER_MINUTE = 20
 #: Drive status bits worth a log line when they change (SAFE comes and goes by design).
@@ -150,46 +153,6 @@ def counter_epoch(path: Path | None, wall_s: float) -> int:
     return epoch
 
 
-def _open_uplink(config: EdgeConfig) -> socket.socket:
-    """Resolve the cloud once and return a UDP socket bound locally and connected to it."""
-    family = (
-        socket.AF_INET6 if ipaddress.ip_address(config.local.host).version == 6 else socket.AF_INET
-    )
-    cloud = config.cloud
-    # An ASCII name goes as bytes: a str is encoded with the IDNA codec, whose import
-    # (stringprep, unicodedata) would stay resident for this one call.
-    host: str | bytes = cloud.host.encode("ascii") if cloud.host.isascii() else cloud.host
-    try:
-        infos = socket.getaddrinfo(host, cloud.port, family, socket.SOCK_DGRAM)
-    except OSError as exc:
-        version = "IPv6" if family == socket.AF_INET6 else "IPv4"
-        raise StartupError(
-            f"cannot resolve cloud.host {cloud.host!r} to an {version} address "
-            f"(local.host is {config.local.host}): {exc}"
-        ) from None
-    remote = infos[0][4]
-    sock = socket.socket(family, socket.SOCK_DGRAM)
-    try:
-        sock.setblocking(False)
-        try:
-            sock.bind((config.local.host, config.local.port))
-        except OSError as exc:
-            raise StartupError(
-                f"cannot bind local {config.local.host}:{config.local.port}: {exc.strerror}"
-            ) from None
-        try:
-            # Connected: the kernel drops datagrams from anyone else, and send needs no address.
-            sock.connect(remote)
-        except OSError as exc:
-            raise StartupError(
-                f"cannot reach cloud {cloud.host} ({remote[0]}) port {cloud.port}: {exc.strerror}"
-            ) from None
-    except BaseException:
-        sock.close()
-        raise
-    return sock
-
-
 def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: int) -> EdgeCore:
     """The plant's :class:`EdgeCore` as the configuration describes it."""
     limits = config.actuator.limits()
@@ -216,14 +179,6 @@ def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: i
         reference=config.fallback.reference_m,
         sample_period_ns=config.sample_period_ns,
     )
-
-
-@dataclasses.dataclass(slots=True)
-class _UdpCounters:
-    sent: int = 0
-    received: int = 0
-    errors: int = 0  # ICMP errors (port unreachable: cloud down) and failed sends
-    dropped: int = 0  # not sent: the socket's buffer was full (nothing is queued)
 
 
 class EdgeDaemon:
@@ -254,18 +209,17 @@ class EdgeDaemon:
         self._limits = config.actuator.limits()
         self._sampler = DriveSampler()
         self._jitter = Histogram()
-        self._udp = _UdpCounters()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._core: EdgeCore | None = None
         self._link: DriveLink | None = None
-        self._sock: socket.socket | None = None
+        self._uplink: Uplink | None = None
         self._schedule: TickSchedule | None = None
         self._timer: PeriodicTimer | None = None
         self._stop: asyncio.Future[str] | None = None
         self._stop_at: float | None = None
         self._open_tick: Tick | None = None
-        self._reply_deadline = 0.0
-        self._reply_timer: asyncio.TimerHandle | None = None
+        self._answered = False  # the open tick's request has its REPORT
+        self._last_core_ns = 0  # the newest time given to the core: its clock never goes back
         self._started_at = 0.0
         self._last_k = -1
         self._ticks = 0
@@ -279,15 +233,13 @@ class EdgeDaemon:
         self._end_stop_reports = 0
         self._unexpected_frames = 0
         self._mapped: NetTuple | None = None
-        self._cloud = NetTuple("", 0)  # the connected peer, as the session names it
-        self._cloud_addr: tuple[object, ...] = ()  # ... and as recvfrom gives it
         self._udp_error_logged = False
         self._switch_log_window = -math.inf
         self._switch_logs = 0
         self._switches_unlogged = 0
         self._loop_errors = 0
         self._safe_seq: int | None = None
-        self._safe_confirmed: asyncio.Future[None] | None = None
+        self._safe_confirmed = False
         self._shutdown_s: float | None = None
 
     # ------------------------------------------------------------------ life cycle
@@ -307,20 +259,26 @@ class EdgeDaemon:
         try:
             self._start(loop)
             reason = await self._stop
-            await self._shutdown(reason)
+            self._shutdown(reason)
         finally:
             self._release()
         return 0
 
     def _start(self, loop: asyncio.AbstractEventLoop) -> None:
         config = self._config
-        self._sock = sock = _open_uplink(config)
-        local, remote = sock.getsockname(), sock.getpeername()
-        cloud, internal = NetTuple(remote[0], remote[1]), NetTuple(local[0], local[1])
-        self._cloud, self._cloud_addr = cloud, tuple(remote)
+        try:
+            self._uplink = uplink = Uplink(
+                NetTuple(config.local.host, config.local.port), config.cloud.host, config.cloud.port
+            )
+        except UplinkError as exc:
+            raise StartupError(str(exc)) from None
+        cloud, internal = uplink.cloud, uplink.local
+        if not uplink.stamped:
+            _log.warning(
+                "the kernel does not stamp received datagrams: delays are measured at the tick"
+            )
         epoch = counter_epoch(config.session.counter_file, time.time())
         self._core = core = build_core(config, cloud, internal, epoch)
-        loop.add_reader(sock.fileno(), self._on_readable)
         serial_cfg = config.serial
         self._link = DriveLink(
             SerialConfig(
@@ -333,11 +291,11 @@ class EdgeDaemon:
                 xonxoff=serial_cfg.xonxoff,
                 exclusive=serial_cfg.exclusive,
             ),
-            loop,
             self._on_frame,
             self._on_link_change,
         )
-        self._send_udp(core.start(time.monotonic_ns()))
+        self._last_core_ns = time.monotonic_ns()
+        self._send_udp(core.start(self._last_core_ns))
         # The first tick one period from now: the port opens at that tick.
         start_ns = time.monotonic_ns() + config.sample_period_ns
         self._started_at = start_ns / 1e9
@@ -373,18 +331,16 @@ class EdgeDaemon:
             self._stop_at = time.monotonic()
             self._stop.set_result(reason)
 
-    async def _shutdown(self, reason: str) -> None:
+    def _shutdown(self, reason: str) -> None:
         began = self._stop_at if self._stop_at is not None else time.monotonic()
         _log.info("%s: commanding the safe angle, saying goodbye", reason)
         # No tick may follow the SAFE with a COMMAND.
         if self._timer is not None:
             self._timer.close()
             self._timer = None
-        self._cancel_reply_timer()
         self._open_tick = None
-        loop = asyncio.get_running_loop()
-        confirmed = False
-        if self._link is not None:
+        link = self._link
+        if link is not None:
             # The configured safe angle at once, then SAFE: the drive holds its safe
             # position (the same angle on a rig set up right) with no command watchdog
             # to wait for.
@@ -393,35 +349,35 @@ class EdgeDaemon:
             frame = self._sampler.safe(after + 1)
             if self._send_frame(frame):
                 self._safe_seq = frame.seq
-                self._safe_confirmed = loop.create_future()
         if self._core is not None:
             self._send_udp([self._core.goodbye()])
         self._notifier.stopping(f"stopping ({reason}): safe angle commanded, goodbye sent")
-        if self._safe_confirmed is not None:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._safe_confirmed, SAFE_CONFIRM_S)
-                confirmed = True
-        if confirmed:
+        if link is not None and self._safe_seq is not None:
+            # Nothing else is left to do: the loop may wait here for the drive's answer.
+            deadline = time.monotonic() + SAFE_CONFIRM_S
+            while not self._safe_confirmed and self._link_connected():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                link.wait(remaining)
+        if self._safe_confirmed:
             _log.info("drive confirmed the safe angle")
         else:
             _log.warning("drive did not confirm the SAFE; its own command watchdog levels the beam")
         self._shutdown_s = time.monotonic() - began
         stats = self.stats()
-        stats["safe_confirmed"] = confirmed
+        stats["safe_confirmed"] = self._safe_confirmed
         stats_log.info("stats %s", json.dumps(stats, sort_keys=True))
 
     def _release(self) -> None:
         if self._timer is not None:
             self._timer.close()
             self._timer = None
-        self._cancel_reply_timer()
         if self._link is not None:
             self._link.close()
-        if self._sock is not None:
-            assert self._loop is not None
-            self._loop.remove_reader(self._sock.fileno())
-            self._sock.close()
-            self._sock = None
+        if self._uplink is not None:
+            self._uplink.close()
+            self._uplink = None
         self._notifier.close()
 
     # ------------------------------------------------------------------ the tick
@@ -435,48 +391,36 @@ class EdgeDaemon:
             tick = schedule.wake(now)
             if tick is None:
                 return
-            if self._open_tick is not None:  # held up past the reply deadline: close it first
-                self._finish()
             self._ticks += 1
             self._last_k = tick.k
             self._jitter.add(tick.lateness)
             self._watchdog(now)
             if link.poll(now) is LinkState.DISCONNECTED:
                 self._ticks_disconnected += 1
-            self._poll_session(time.monotonic_ns())
-            self._open_tick = tick
-            frame = self._sampler.request(tick.k)
-            if self._send_frame(frame):
-                timeout = self._config.serial.timeout_s
-                self._reply_deadline = now + timeout
-                assert self._loop is not None
-                self._reply_timer = self._loop.call_later(timeout, self._on_reply_timeout)
             else:
-                self._finish()
+                link.wait(0)  # what came since the last tick: the COMMAND's REPORT, late answers
+            self._poll_session(time.monotonic_ns())
+            self._open_tick, self._answered = tick, False
+            if self._send_frame(self._sampler.request(tick.k)):
+                # The loop has nothing else to do meanwhile: the tick waits for the answer.
+                deadline = now + self._config.serial.timeout_s
+                while not self._answered and self._link_connected():
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    link.wait(remaining)
+            self._finish()
             self._status(now)
         except Exception:
             self._internal_error("tick")
 
-    def _on_reply_timeout(self) -> None:
-        try:
-            self._reply_timer = None
-            remaining = self._reply_deadline - time.monotonic()
-            if remaining > 2e-4:  # uvloop's millisecond timers fire early
-                assert self._loop is not None
-                self._reply_timer = self._loop.call_later(remaining, self._on_reply_timeout)
-                return
-            if self._open_tick is not None:
-                self._finish()
-        except Exception:
-            self._internal_error("reply timeout")
-
     def _finish(self) -> None:
         """Close the open tick: decide u(k) on its measurement and send it out."""
         tick, self._open_tick = self._open_tick, None
-        self._cancel_reply_timer()
         core = self._core
         assert tick is not None and core is not None
         reading = self._sampler.close()
+        self._receive_uplink()
         if reading.kind is ReadingKind.HOLD:
             if reading.entered_hold:
                 _log.warning(
@@ -509,10 +453,11 @@ class EdgeDaemon:
             else:
                 self._mark_ready()
         rtt = self._sampler.last_rtt
+        self._last_core_ns = now_ns = max(time.monotonic_ns(), self._last_core_ns)
         result = core.tick(
             tick.k,
             report.position_m,
-            time.monotonic_ns(),
+            now_ns,
             jitter_ns=round(tick.lateness * 1e9),
             serial_rtt_ns=None if rtt is None else round(rtt * 1e9),
         )
@@ -544,13 +489,11 @@ class EdgeDaemon:
             if not isinstance(frame, Report):
                 self._unexpected_frames += 1
                 return
-            answered = self._sampler.report(frame, at)
+            if self._sampler.report(frame, at):
+                self._answered = True
             self._note_status(frame.status)
-            confirm = self._safe_confirmed
-            if frame.seq == self._safe_seq and confirm is not None and not confirm.done():
-                confirm.set_result(None)
-            if answered and self._open_tick is not None:
-                self._finish()
+            if frame.seq == self._safe_seq:
+                self._safe_confirmed = True
         except Exception:
             self._internal_error("drive frame")
 
@@ -577,33 +520,21 @@ class EdgeDaemon:
 
     # ------------------------------------------------------------------ cloud
 
-    def _on_readable(self) -> None:
-        sock = self._sock
-        assert sock is not None
-        # One datagram per wake-up: the reader is level-triggered, so a second one queued
-        # wakes the loop again, and the usual case costs no extra recvfrom for EAGAIN.
-        try:
-            data, addr = sock.recvfrom(UDP_RECEIVE_BYTES)
-        except BlockingIOError:
+    def _receive_uplink(self) -> None:
+        """Feed the core every datagram that arrived since the last tick, at its arrival time."""
+        uplink, core = self._uplink, self._core
+        assert uplink is not None and core is not None
+        now_ns = time.monotonic_ns()
+        datagrams, error = uplink.receive(now_ns, time.time_ns(), self._last_core_ns)
+        if error is not None:
+            self._on_udp_error(error)
+        if not datagrams:
             return
-        except OSError as exc:  # a connected UDP socket reports ICMP errors here
-            self._on_udp_error(exc)
-            return
-        self._on_datagram(data, addr)
-
-    def _on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
-        try:
-            core = self._core
-            assert core is not None
-            self._udp.received += 1
-            self._udp_error_logged = False
-            now_ns = time.monotonic_ns()
-            # Connected: datagrams come from the peer, whose tuple is built once.
-            if addr == self._cloud_addr:
-                source = self._cloud
-            else:
-                source = NetTuple(str(addr[0]), int(addr[1]))
-            for event in core.receive(data, source, now_ns):
+        self._udp_error_logged = False
+        cloud = uplink.cloud  # connected: whatever arrives is the cloud's
+        for datagram in datagrams:
+            self._last_core_ns = max(datagram.arrival_ns, self._last_core_ns)
+            for event in core.receive(datagram.data, cloud, self._last_core_ns):
                 if isinstance(event, Bound):
                     if event.mapped != self._mapped:
                         self._mapped = event.mapped
@@ -612,28 +543,17 @@ class EdgeDaemon:
                 elif isinstance(event, Rejected):
                     self._mapped = None
                     _log.warning("cloud rejected us: %s", event.reason.name)
-            self._poll_session(now_ns)
-        except Exception:
-            self._internal_error("datagram")
 
     def _on_udp_error(self, exc: OSError) -> None:
-        self._udp.errors += 1
         if not self._udp_error_logged:
             self._udp_error_logged = True
             _log.warning("cloud socket: %s (logged once until the cloud answers)", exc)
 
     def _send_udp(self, datagrams: list[bytes]) -> None:
-        sock = self._sock
-        assert sock is not None
-        for datagram in datagrams:
-            try:
-                sock.send(datagram)
-            except BlockingIOError:
-                self._udp.dropped += 1  # a sample queued behind others would arrive stale
-            except OSError as exc:
-                self._on_udp_error(exc)
-            else:
-                self._udp.sent += 1
+        assert self._uplink is not None
+        error = self._uplink.send(datagrams)
+        if error is not None:
+            self._on_udp_error(error)
 
     def _poll_session(self, now_ns: int) -> None:
         core = self._core
@@ -715,7 +635,7 @@ class EdgeDaemon:
                 "answers_lost": self._sampler.roundtrip.lost,
                 "answers_unmatched": self._sampler.roundtrip.unmatched,
             },
-            "udp": dataclasses.asdict(self._udp),
+            "udp": dataclasses.asdict(self._uplink.counters) if self._uplink is not None else {},
             "watchdog_pings": self._pings,
             "notify_failures": self._notifier.failures,
             "ready": self._ready,
@@ -762,11 +682,6 @@ class EdgeDaemon:
         time.sleep(self._stall_s)  # the point: nothing runs, no watchdog ping
 
     # ------------------------------------------------------------------ plumbing
-
-    def _cancel_reply_timer(self) -> None:
-        if self._reply_timer is not None:
-            self._reply_timer.cancel()
-            self._reply_timer = None
 
     def _internal_error(self, where: str) -> None:
         """Called from ``except Exception`` in every callback: a bug costs a tick, not the plant."""

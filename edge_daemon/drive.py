@@ -1,18 +1,23 @@
-"""Thin pyserial adapter between the asyncio loop and the servo drive.
+"""Thin pyserial adapter between the edge daemon's tick and the servo drive.
 
 pyserial opens and configures the port (termios, exclusive lock); the data path
-is ``os.read``/``os.write`` on its file descriptor, watched with
-``loop.add_reader``. That keeps the daemon's 50 Hz period: the loop never waits
-on the port (a short-timeout read would block every tick for its timeout, and
-pyserial's ``write`` with ``write_timeout=0`` spins on ``EAGAIN``), a report is
-parsed the moment its bytes arrive, and an idle port costs nothing. uvloop
-implements ``add_reader`` the same way.
+is ``os.read``/``os.write`` on its non-blocking file descriptor, and waiting is
+``poll(2)`` on it, done by the tick itself (:meth:`DriveLink.wait`): the tick
+asks the drive, waits at most ``serial.timeout_s`` for the answer and commands
+on it, all in one callback of the event loop. The port is not watched by the
+loop between ticks, since nothing waits for what arrives then (the COMMAND's
+REPORT is read at the next tick): each tick costs the daemon two wake-ups, the
+tick's and the answer's, instead of one per frame. The loop is held up for at
+most the reply deadline, which the configuration keeps below the period.
 
-A vanished port (cable or USB adapter pulled, pty closed) shows up as ``EIO``
-or end-of-file on read, or an error on write; it becomes
-:attr:`LinkState.DISCONNECTED`, never an exception. The daemon calls
-:meth:`DriveLink.poll` every tick, which reopens the port on the schedule of a
-:class:`Backoff`, a pure state machine driven by ``now``.
+A read is only made when ``poll`` says the port is readable: with pyserial's
+``timeout=0`` (``VMIN = VTIME = 0``) an empty port reads as zero bytes, which
+is also how a vanished device reads. A vanished port (cable or USB adapter
+pulled, pty closed) shows up as ``EIO``, a hang-up or end-of-file on read, or
+an error on write; it becomes :attr:`LinkState.DISCONNECTED`, never an
+exception. The daemon calls :meth:`DriveLink.poll` every tick, which reopens
+the port on the schedule of a :class:`Backoff`, a pure state machine driven by
+``now``.
 
 A drive that stops answering while its port stays open (a stall) is not a
 disconnection; the daemon sees it as reports that stop arriving.
@@ -20,11 +25,11 @@ disconnection; the daemon sees it as reports that stop arriving.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import enum
 import math
 import os
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +40,7 @@ from edge_daemon.drive_protocol import Frame, FrameParser, ParserStats, encode
 
 _PARITIES = {"N": serial.PARITY_NONE, "E": serial.PARITY_EVEN, "O": serial.PARITY_ODD}
 _READ_CHUNK = 4096
+_READABLE = select.POLLIN | select.POLLPRI
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,7 +154,7 @@ class LinkStats:
 
 
 class DriveLink:
-    """The drive's serial port on an asyncio loop: frames out, frames in, link changes.
+    """The drive's serial port: frames out, frames in (while waiting), link changes.
 
     Starts disconnected; the first :meth:`poll` opens the port.
 
@@ -156,8 +162,6 @@ class DriveLink:
     ----------
     config
         Port settings.
-    loop
-        The daemon's event loop (asyncio or uvloop).
     on_frame
         Called with each received frame and its receive time on ``clock``.
     on_change
@@ -171,7 +175,6 @@ class DriveLink:
     def __init__(
         self,
         config: SerialConfig,
-        loop: asyncio.AbstractEventLoop,
         on_frame: Callable[[Frame, float], None],
         on_change: Callable[[LinkChange], None],
         *,
@@ -179,7 +182,6 @@ class DriveLink:
         backoff: Backoff | None = None,
     ) -> None:
         self.config = config
-        self._loop = loop
         self._on_frame = on_frame
         self._on_change = on_change
         self._clock = clock
@@ -187,6 +189,7 @@ class DriveLink:
         self._parser = FrameParser()
         self._port: serial.Serial | None = None
         self._fd = -1
+        self._poller = select.poll()
         self._unsent = b""
         self._healthy = False
         self._connects = 0
@@ -242,10 +245,36 @@ class DriveLink:
             less than the next tick's, so nothing is queued.
         """
         data = encode(frame)
+        if self._unsent and self._port is not None:
+            self._write(self._unsent, new_frame=False)  # the rest of the previous frame first
         if self._port is None or self._unsent:
             self._frames_not_sent += 1
             return False
         return self._write(data)
+
+    def wait(self, timeout_s: float) -> None:
+        """Wait at most ``timeout_s`` for the port, then read and parse what it has.
+
+        Returns after the first readiness (a frame may still be incomplete: call
+        again with what is left of the deadline), after ``timeout_s`` with nothing
+        read, or at once when the port is closed. ``0`` reads what is waiting
+        without waiting. ``poll(2)`` counts in whole milliseconds, so a wait may
+        end up to 1 ms after ``timeout_s``. Frames go to ``on_frame``, stamped
+        with the time they were read; a half-written frame is finished here when
+        the port takes it.
+        """
+        if self._port is None:
+            return
+        try:
+            events = self._poller.poll(max(0, math.ceil(timeout_s * 1000)))
+        except OSError as exc:
+            self._lost(f"poll failed: {exc}")
+            return
+        for _, mask in events:
+            if mask & select.POLLOUT and self._unsent:
+                self._write(self._unsent, new_frame=False)
+            if self._port is not None and mask & ~select.POLLOUT:
+                self._read()  # readable, or a hang-up / error that the read reports
 
     def close(self) -> None:
         """Close the port for good (no :class:`LinkChange` is reported)."""
@@ -285,11 +314,11 @@ class DriveLink:
         self._fd = port.fileno()
         self._healthy = False
         self._parser.reset()
-        self._loop.add_reader(self._fd, self._readable)
+        self._poller.register(self._fd, _READABLE)
         self._connects += 1
         self._on_change(LinkChange(LinkState.CONNECTED, now, f"opened {cfg.port}"))
 
-    def _readable(self) -> None:
+    def _read(self) -> None:
         try:
             data = os.read(self._fd, _READ_CHUNK)
         except (BlockingIOError, InterruptedError):
@@ -324,15 +353,11 @@ class DriveLink:
             self._frames_sent += 1
         self._bytes_sent += written
         self._unsent = data[written:]
-        if self._unsent:
-            # Finish the frame when the kernel has room: half a frame on the line
-            # would be a torn frame for the drive.
-            self._loop.add_writer(self._fd, self._writable)
+        if self._port is not None:
+            # Finish the frame when the kernel has room (wait() watches for it): half a
+            # frame on the line would be a torn frame for the drive.
+            self._poller.modify(self._fd, _READABLE | (select.POLLOUT if self._unsent else 0))
         return True
-
-    def _writable(self) -> None:
-        self._loop.remove_writer(self._fd)
-        self._write(self._unsent, new_frame=False)
 
     def _lost(self, reason: str) -> None:
         self._release()
@@ -344,8 +369,8 @@ class DriveLink:
     def _release(self) -> None:
         if self._port is None:
             return
-        self._loop.remove_reader(self._fd)
-        self._loop.remove_writer(self._fd)
+        with contextlib.suppress(KeyError):
+            self._poller.unregister(self._fd)
         # Closing a vanished device can fail; the descriptor is gone either way.
         with contextlib.suppress(serial.SerialException, OSError):
             self._port.close()

@@ -6,7 +6,7 @@ Every tick ``k`` is one exchange with the drive (``docs/edge.md``, "The tick")::
              ◀── REPORT(2k)         y(k), actual gear angle, status, sampled on arrival
     u(k) = EdgeCore.tick(k, y(k))
              ──▶ COMMAND(2k+1, u)   then the sample goes to the cloud
-             ◀── REPORT(2k+1)       kept as the newest measurement
+             ◀── REPORT(2k+1)       read at the next tick, kept as the newest measurement
 
 Asking first and commanding on the answer keeps ``y(k)`` a fresh sample of
 tick ``k`` (about 3 ms old at 115200 baud) rather than the answer to the
@@ -143,7 +143,7 @@ class DriveSampler:
             raise ValueError(f"stale limit must be >= 0 ticks, got {stale_limit}")
         self._stale_limit = stale_limit
         self.roundtrip = RoundTrip()
-        #: Serial round trips of every answered frame.
+        #: Serial round trips of the ticks' requests (PING or SAFE to its REPORT).
         self.rtt = Histogram()
         self.last_rtt: float | None = None
         #: The newest REPORT, whatever it answered.
@@ -187,11 +187,13 @@ class DriveSampler:
         """Take a REPORT received at ``now``; True if it answers the open tick's request."""
         self.counters.reports += 1
         rtt = self.roundtrip.answered(report.seq, now)
-        if rtt is not None:
-            self.last_rtt = rtt
-            self.rtt.add(rtt)
         self.latest = report
         if report.seq == self._open and self._answer is None:
+            # Only the request's answer is awaited, so only its arrival time is exact;
+            # the COMMAND's REPORT is read when the next tick looks.
+            if rtt is not None:
+                self.last_rtt = rtt
+                self.rtt.add(rtt)
             self._answer = report
             return True
         if report.seq % 2 == 0 and report.seq != self._open:

@@ -7,7 +7,6 @@ bound a wait; no test asserts on how long something took.
 
 from __future__ import annotations
 
-import asyncio
 import csv
 import json
 import math
@@ -366,84 +365,93 @@ def test_backoff_doubles_up_to_its_maximum_and_resets() -> None:
 
 
 def test_missing_port_is_a_state_not_an_exception(tmp_path: Path) -> None:
-    async def scenario() -> None:
-        changes: list[LinkChange] = []
-        link = DriveLink(
-            SerialConfig(str(tmp_path / "nothing")),
-            asyncio.get_running_loop(),
-            lambda frame, at: None,
-            changes.append,
-            backoff=Backoff(0.1, 1.0),
-        )
-        assert link.poll(10.0) is LinkState.DISCONNECTED
-        assert link.poll(10.05) is LinkState.DISCONNECTED  # not due: no attempt
-        assert link.poll(10.1) is LinkState.DISCONNECTED
-        assert link.stats.open_failures == 2
-        assert link.send(Command(1, 0.0)) is False and link.stats.frames_not_sent == 1
-        # Only the first failure of a run is reported.
-        assert [(c.state, c.reason.startswith("open failed")) for c in changes] == [
-            (LinkState.DISCONNECTED, True)
-        ]
-
-    asyncio.run(scenario())
+    changes: list[LinkChange] = []
+    link = DriveLink(
+        SerialConfig(str(tmp_path / "nothing")),
+        lambda frame, at: None,
+        changes.append,
+        backoff=Backoff(0.1, 1.0),
+    )
+    assert link.poll(10.0) is LinkState.DISCONNECTED
+    assert link.poll(10.05) is LinkState.DISCONNECTED  # not due: no attempt
+    assert link.poll(10.1) is LinkState.DISCONNECTED
+    assert link.stats.open_failures == 2
+    assert link.send(Command(1, 0.0)) is False and link.stats.frames_not_sent == 1
+    link.wait(0.5)  # returns at once: nothing to wait on
+    # Only the first failure of a run is reported.
+    assert [(c.state, c.reason.startswith("open failed")) for c in changes] == [
+        (LinkState.DISCONNECTED, True)
+    ]
 
 
 def test_link_counts_faults_survives_unplug_and_reconnects(tmp_path: Path) -> None:
     with fake_drive(tmp_path, "--command-timeout", "0.2", "--seed", "3") as drive:
-        asyncio.run(_link_scenario(drive))
+        _link_scenario(drive)
         result = drive.finish()
     assert result["unplugs"] == 1 and result["timeouts"] == 1
 
 
-async def _link_scenario(drive: FakeDrive) -> None:
-    frames: asyncio.Queue[Frame] = asyncio.Queue()
-    changes: asyncio.Queue[LinkChange] = asyncio.Queue()
+def _link_scenario(drive: FakeDrive) -> None:
+    frames: list[Frame] = []
+    changes: list[LinkChange] = []
     link = DriveLink(
         SerialConfig(drive.path),
-        asyncio.get_running_loop(),
-        lambda frame, at: frames.put_nowait(frame),
-        changes.put_nowait,
+        lambda frame, at: frames.append(frame),
+        changes.append,
         backoff=Backoff(0.05, 0.2),
     )
     seq = 0
 
-    async def ask(frame: Frame) -> Report:
+    def ask(frame: Frame) -> Report:
+        """Send ``frame`` and wait (as the daemon's tick does) for the REPORT echoing it."""
         assert link.send(frame)
-        while True:
-            report = await asyncio.wait_for(frames.get(), WAIT)
-            assert isinstance(report, Report)
-            if report.seq == frame.seq:
-                return report
+        deadline = time.monotonic() + WAIT
+        while time.monotonic() < deadline:
+            link.wait(deadline - time.monotonic())
+            for report in frames:
+                if isinstance(report, Report) and report.seq == frame.seq:
+                    frames.clear()
+                    return report
+        raise AssertionError(f"no REPORT echoing {frame.seq} within {WAIT} s")
+
+    def wait_change() -> LinkChange:
+        deadline = time.monotonic() + WAIT
+        while not changes and time.monotonic() < deadline:
+            link.wait(0.02)  # the tick: reads, and sees a vanished port
+            link.poll(time.monotonic())
+        return changes.pop(0)
 
     assert link.poll(time.monotonic()) is LinkState.CONNECTED
-    assert (await asyncio.wait_for(changes.get(), WAIT)).state is LinkState.CONNECTED
-    assert (await ask(Ping(0))).status & Status.SAFE
+    assert changes.pop(0).state is LinkState.CONNECTED
+    assert ask(Ping(0)).status & Status.SAFE
 
     # Bad CRCs: every tick commands; some answers are dropped and counted, none raise.
     drive.control("bad-crc 0.5")
     for _ in range(40):
         seq += 1
         assert link.send(Command(seq, 0.05))
-        await asyncio.sleep(0.01)  # the tick
+        link.wait(0.01)  # the tick's wait
     drive.control("bad-crc 0")
     seq += 1
-    assert (await ask(Command(seq, 0.05))).seq == seq
+    assert ask(Command(seq, 0.05)).seq == seq
     assert link.parser_stats.bad_crc > 0 and link.parser_stats.frames > 1
 
     # Unplug: a typed disconnection, then reconnection with backoff on the stable link.
     drive.control("unplug 0.5")
-    lost = await asyncio.wait_for(changes.get(), WAIT)
+    lost = wait_change()
     assert lost.state is LinkState.DISCONNECTED and link.state is LinkState.DISCONNECTED
     while link.poll(time.monotonic()) is LinkState.DISCONNECTED:
         seq += 1
         assert not link.send(Command(seq, 0.05))  # refused while disconnected, never raises
-        await asyncio.sleep(0.02)  # the tick
-    assert (await asyncio.wait_for(changes.get(), WAIT)).state is LinkState.CONNECTED
+        link.wait(0.02)  # returns at once while disconnected
+        time.sleep(0.02)  # the tick
+    assert changes.pop(0).state is LinkState.CONNECTED
     # Nobody commanded the drive while unplugged, so its watchdog went safe.
+    frames.clear()
     seq += 1
-    assert (await ask(Ping(seq))).status == Status.SAFE | Status.CMD_TIMEOUT
+    assert ask(Ping(seq)).status == Status.SAFE | Status.CMD_TIMEOUT
     seq += 1
-    assert not (await ask(Command(seq, 0.0))).status & Status.SAFE
+    assert not ask(Command(seq, 0.0)).status & Status.SAFE
 
     stats = link.stats
     assert stats.connects == 2 and stats.disconnects == 1 and stats.open_failures >= 1
