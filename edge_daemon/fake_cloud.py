@@ -65,6 +65,10 @@ class FakeCloud(asyncio.DatagramProtocol):
         :attr:`reference` may be changed while it runs, as ``set-reference`` does.
     on_sample
         Called for every authenticated sample, answered or not.
+    on_answer
+        Called for every answer sent, with the sample's ``k`` and the monotonic
+        times (ns) just before and just after it was handed to the socket: the
+        edge's measured delay of that answer must fall between them.
     """
 
     def __init__(
@@ -77,6 +81,7 @@ class FakeCloud(asyncio.DatagramProtocol):
         mode: Mode = Mode.DDPC,
         reference: float = REFERENCE_M,
         on_sample: SampleHook | None = None,
+        on_answer: Callable[[int, int, int], None] | None = None,
     ) -> None:
         self.endpoint = CloudEndpoint(keys, counter_epoch=int(time.time()))
         self._answer = answer
@@ -85,6 +90,7 @@ class FakeCloud(asyncio.DatagramProtocol):
         self._mode = mode
         self.reference = reference
         self._on_sample = on_sample
+        self._on_answer = on_answer
         self._transport: asyncio.DatagramTransport | None = None
         #: While False the cloud is silent: nothing is answered (``on_sample`` still sees samples).
         self.answering = True
@@ -138,7 +144,10 @@ class FakeCloud(asyncio.DatagramProtocol):
             values,
         )
         self.answers += 1
+        before = time.monotonic_ns()
         self._send(self.endpoint.send(node_id, control, time.monotonic()))
+        if self._on_answer is not None:
+            self._on_answer(sample.k, before, time.monotonic_ns())
 
     def _send(self, out: tuple[bytes, NetTuple] | None) -> None:
         if out is not None and self._transport is not None:

@@ -95,9 +95,16 @@ class Rig:
         self.progress = asyncio.Event()
         self.samples: list[Sample] = []
         self.answered: set[int] = set()
+        #: k -> monotonic ns just before and just after the cloud sent its answer.
+        self.answer_sent: dict[int, tuple[int, int]] = {}
         self.notes: list[tuple[float, str]] = []
         self.cloud = FakeCloud(
-            {1: (1, KEY)}, answer, delay_s=CLOUD_DELAY_S, horizon=HORIZON, on_sample=self._sample
+            {1: (1, KEY)},
+            answer,
+            delay_s=CLOUD_DELAY_S,
+            horizon=HORIZON,
+            on_sample=self._sample,
+            on_answer=lambda k, before, after: self.answer_sent.__setitem__(k, (before, after)),
         )
         self.csv = tmp / "commands.csv"
         self.daemon: asyncio.subprocess.Process | None = None
@@ -296,6 +303,29 @@ def assert_prescribed_elements(samples: list[Sample], applied: dict[int, int]) -
             assert round(s.u * 1e6) == angle_urad(s.k)
 
 
+def assert_delays_are_arrival_times(r: Rig) -> None:
+    """The delay in each sample is the answer's *arrival* minus its sample's send time.
+
+    The daemon reads the cloud's datagrams only at its ticks, up to a period after
+    they arrived; the kernel's receive stamp must stand in for the arrival. Edge and
+    cloud share this machine's monotonic clock, so the arrival lies between the
+    moments just before and just after the cloud handed the answer to its socket
+    (loopback queues it at the edge within the send), give or take the stamp's
+    conversion from the realtime clock (well under the 1 ms allowed).
+    """
+    sent_at = {s.k: s.t_send_ns for s in r.samples}
+    checked = 0
+    for s in r.samples:
+        if s.delay_us < 0 or s.answered_k not in r.answer_sent:
+            continue
+        before, after = r.answer_sent[s.answered_k]
+        t_send = sent_at[s.answered_k]
+        low, high = (before - t_send) // 1000 - 1000, (after - t_send) // 1000 + 1000
+        assert low <= s.delay_us <= high, f"tick {s.k}: delay {s.delay_us} µs not in {low}..{high}"
+        checked += 1
+    assert checked >= 100
+
+
 # --- acceptance: element by element, stop, footprint --------------------------------------
 
 
@@ -329,6 +359,7 @@ def test_applies_the_prescribed_element_each_tick_and_stops_safe(
         # tick is element 1 or later: the alignment is doing work (element 0 is right too
         # when a tick decides late, as on a loaded machine; the check above covers both).
         assert sum(s.tau >= 1 for s in cloud) > len(cloud) / 2
+        assert_delays_are_arrival_times(r)
         # SIGTERM: the configured safe angle, then SAFE, are the last frames the drive
         # applied, and the cloud heard goodbye.
         assert (rows[-2]["kind"], rows[-2]["angle_urad"]) == ("command", "0")
