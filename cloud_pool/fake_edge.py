@@ -432,7 +432,7 @@ class FakeEdgeFleet:
             heapq.heappush(self._heap, (node.next_deadline_ns(), node.spec.node_id))
         self._timer = PeriodicTimer(loop, now + SCHEDULER_NS, SCHEDULER_NS, self._wake)
 
-    def _wake(self, _expiries: int) -> None:
+    def _wake(self) -> None:
         now = time.monotonic_ns()
         heap = self._heap
         nodes = self.nodes

@@ -382,7 +382,7 @@ class EdgeDaemon:
 
     # ------------------------------------------------------------------ the tick
 
-    def _on_timer(self, expiries: int) -> None:
+    def _on_timer(self) -> None:
         try:
             schedule, link = self._schedule, self._link
             assert schedule is not None and link is not None

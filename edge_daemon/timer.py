@@ -10,8 +10,10 @@ A timerfd armed with an absolute ``CLOCK_MONOTONIC`` start and an interval
 expires at exactly ``start + n * period``: the kernel adds the interval to the
 previous expiry, not to the wake-up, so the tick does not drift. The loop
 watches the descriptor with ``add_reader`` like any other (asyncio and uvloop
-alike), nothing spins, and a read returns how many expiries passed, so a loop
-that was held up learns it missed ticks.
+alike) and nothing spins. A loop that was held up past several expiries gets
+one callback; which ticks it missed is told by the clock
+(:class:`~edge_daemon.ticker.TickSchedule`), so the expiry count the read
+returns is not passed on.
 
 ``os.timerfd_create`` only arrives in Python 3.13; on 3.11 libc is called
 through ``ctypes`` (stdlib).
@@ -22,7 +24,6 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import os
-import sys
 import time
 from collections.abc import Callable
 
@@ -43,7 +44,7 @@ def _timespec(ns: int) -> _Timespec:
 
 
 class PeriodicTimer:
-    """Calls ``callback(expiries)`` on the loop at ``start_ns + n * period_ns``.
+    """Calls ``callback()`` on the loop at ``start_ns + n * period_ns``.
 
     Parameters
     ----------
@@ -54,8 +55,7 @@ class PeriodicTimer:
     period_ns
         Interval between expiries, > 0.
     callback
-        Called with the number of expiries since the previous call (1 unless
-        the loop was held up).
+        Called once per wake-up (once for several expiries if the loop was held up).
 
     Raises
     ------
@@ -68,7 +68,7 @@ class PeriodicTimer:
         loop: asyncio.AbstractEventLoop,
         start_ns: int,
         period_ns: int,
-        callback: Callable[[int], None],
+        callback: Callable[[], None],
     ) -> None:
         if period_ns <= 0:
             raise ValueError(f"period must be positive, got {period_ns} ns")
@@ -93,10 +93,10 @@ class PeriodicTimer:
 
     def _readable(self) -> None:
         try:
-            expiries = int.from_bytes(os.read(self._fd, 8), sys.byteorder)
+            os.read(self._fd, 8)  # the expiry count, which re-arms the descriptor
         except BlockingIOError:  # another reader got there first; nothing expired
             return
-        self._callback(expiries)
+        self._callback()
 
     def close(self) -> None:
         """Stop and release the timer (idempotent)."""
