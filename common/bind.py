@@ -42,6 +42,7 @@ from common.protocol import (
     Reject,
     RejectReason,
     Sample,
+    TagKey,
     open_datagram,
     peek_key_id,
     seal,
@@ -534,7 +535,7 @@ class CloudEndpoint:
             raise ValueError(f"bind lifetime {lifetime_s} s outside 1..65535")
         self._table = BindTable(lifetime_s, max_binds)
         self._limiter = limiter if limiter is not None else SourceLimiter()
-        self._secrets: dict[int, bytes] = {}
+        self._secrets: dict[int, TagKey] = {}
         self._by_key: dict[int, _Node] = {}
         self._nodes: dict[int, _Node] = {}
         for key_id, (node_id, secret) in keys.items():
@@ -546,7 +547,7 @@ class CloudEndpoint:
             if node is None:
                 node = _Node(node_id, key_id, replay_window, counter_epoch)
                 self._nodes[node_id] = node
-            self._secrets[key_id] = bytes(secret)
+            self._secrets[key_id] = TagKey(secret)
             self._by_key[key_id] = node
         self._drops = dict.fromkeys(DropReason, 0)
 

@@ -6,7 +6,8 @@ Every datagram is::
 
 all integers big-endian. The tag is the first 16 bytes of
 HMAC-SHA256(key, header || payload), compared with :func:`hmac.compare_digest`.
-``docs/protocol.md`` documents every byte.
+``docs/protocol.md`` documents every byte. Keys travel as :class:`TagKey`, keyed
+once per secret.
 
 Decoding never raises: :func:`open_datagram` returns either a :class:`Packet`
 or a :class:`Drop` carrying a :class:`DropReason`. Encoding a message that
@@ -17,6 +18,7 @@ and raises :class:`ValueError`.
 from __future__ import annotations
 
 import enum
+import hashlib
 import hmac
 import ipaddress
 import math
@@ -278,6 +280,8 @@ _FIXED_LEN: dict[int, int] = {
     MsgType.REJECT: _REJECT.size,
 }
 
+_CONTROL_TYPE = int(MsgType.CONTROL)
+
 _U32 = 0xFFFF_FFFF
 _U64 = 0xFFFF_FFFF_FFFF_FFFF
 
@@ -316,29 +320,8 @@ def _answered_k_ok(k: int, answered_k: int) -> bool:
 
 
 def _encode_payload(msg: Message) -> bytes:
+    # The two per-tick types first: each case is an isinstance test.
     match msg:
-        case Hello():
-            software = msg.software.encode()
-            # NUL is the padding: a name holding one would not come back intact.
-            if len(software) > 16 or b"\x00" in software:
-                raise ValueError("software version must be at most 16 bytes of UTF-8, no NUL")
-            if msg.sample_period_us == 0:
-                raise ValueError("sample period must be positive")
-            return _HELLO.pack(msg.node_id, msg.internal.pack(), msg.sample_period_us, software)
-        case BindReply():
-            check_horizon(msg.horizon)
-            if not (math.isfinite(msg.lam) and msg.lam >= 0):
-                raise ValueError("lambda must be finite and non-negative")
-            if msg.sample_period_us == 0:
-                raise ValueError("sample period must be positive")
-            return _BIND_REPLY.pack(
-                msg.mapped.pack(),
-                msg.lifetime_s,
-                msg.horizon,
-                msg.columns,
-                msg.sample_period_us,
-                msg.lam,
-            )
         case Sample():
             if not (math.isfinite(msg.u) and math.isfinite(msg.y)):
                 raise ValueError("u and y must be finite")
@@ -373,6 +356,28 @@ def _encode_payload(msg: Message) -> bytes:
                 msg.reference,
             )
             return head + struct.pack(f"!{len(msg.values)}d", *msg.values)
+        case Hello():
+            software = msg.software.encode()
+            # NUL is the padding: a name holding one would not come back intact.
+            if len(software) > 16 or b"\x00" in software:
+                raise ValueError("software version must be at most 16 bytes of UTF-8, no NUL")
+            if msg.sample_period_us == 0:
+                raise ValueError("sample period must be positive")
+            return _HELLO.pack(msg.node_id, msg.internal.pack(), msg.sample_period_us, software)
+        case BindReply():
+            check_horizon(msg.horizon)
+            if not (math.isfinite(msg.lam) and msg.lam >= 0):
+                raise ValueError("lambda must be finite and non-negative")
+            if msg.sample_period_us == 0:
+                raise ValueError("sample period must be positive")
+            return _BIND_REPLY.pack(
+                msg.mapped.pack(),
+                msg.lifetime_s,
+                msg.horizon,
+                msg.columns,
+                msg.sample_period_us,
+                msg.lam,
+            )
         case Keepalive():
             return _KEEPALIVE.pack(msg.t_send_ns)
         case Goodbye():
@@ -435,19 +440,46 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
     return Reject(reason_m)
 
 
-def _payload_length_ok(msg_type: int, length: int) -> bool:
-    if msg_type == MsgType.CONTROL:
-        extra = length - _CONTROL_HEAD.size
-        return extra >= 8 and extra % 8 == 0
-    return length == _FIXED_LEN[msg_type]
+#: SHA-256's block size, to which RFC 2104 pads the key.
+_SHA256_BLOCK = 64
+_IPAD = bytes(b ^ 0x36 for b in range(256))
+_OPAD = bytes(b ^ 0x5C for b in range(256))
 
 
-def _tag(key: bytes, signed: bytes) -> bytes:
-    # hmac.digest is the one-shot fast path (no HMAC object).
-    return hmac.digest(key, signed, "sha256")[:TAG_LEN]
+class TagKey:
+    """A per-node secret, keyed for HMAC-SHA256 (RFC 2104) once: make one per secret.
+
+    The inner and outer hash states absorb the padded key here; each :meth:`tag`
+    copies them, so a datagram costs four hash calls and no key setup (a fresh
+    :func:`hmac.digest` pads the key and, without OpenSSL, builds the HMAC in
+    Python every time). Works on hashlib's SHA-256 whichever backs it, OpenSSL or
+    the interpreter's own. The secret is not kept, and ``repr`` shows none of it.
+
+    Parameters
+    ----------
+    secret
+        The key, any length (longer than 64 bytes is hashed first, as RFC 2104 says).
+    """
+
+    __slots__ = ("_inner", "_outer")
+
+    def __init__(self, secret: bytes) -> None:
+        if len(secret) > _SHA256_BLOCK:
+            secret = hashlib.sha256(secret).digest()
+        padded = secret.ljust(_SHA256_BLOCK, b"\x00")
+        self._inner = hashlib.sha256(padded.translate(_IPAD))
+        self._outer = hashlib.sha256(padded.translate(_OPAD))
+
+    def tag(self, signed: bytes) -> bytes:
+        """The first :data:`TAG_LEN` bytes of HMAC-SHA256(secret, ``signed``)."""
+        inner = self._inner.copy()
+        inner.update(signed)
+        outer = self._outer.copy()
+        outer.update(inner.digest())
+        return outer.digest()[:TAG_LEN]
 
 
-def seal(msg: Message, *, key_id: int, counter: int, key: bytes, direction: Direction) -> bytes:
+def seal(msg: Message, *, key_id: int, counter: int, key: TagKey, direction: Direction) -> bytes:
     """Encode and authenticate one message.
 
     Parameters
@@ -459,7 +491,7 @@ def seal(msg: Message, *, key_id: int, counter: int, key: bytes, direction: Dire
     counter
         This direction's packet counter (64-bit, strictly increasing per sender).
     key
-        The per-node secret.
+        The per-node secret, keyed.
     direction
         Which way the packet travels; must be allowed for the message type.
 
@@ -491,7 +523,7 @@ def seal(msg: Message, *, key_id: int, counter: int, key: bytes, direction: Dire
         raise ValueError(f"{msg_type.name} field out of range: {exc}") from exc
     header = _HEADER.pack(MAGIC, VERSION, msg_type, direction, 0, key_id, counter, len(payload))
     signed = header + payload
-    return signed + _tag(key, signed)
+    return signed + key.tag(signed)
 
 
 def _check_header(datagram: bytes) -> tuple[int, int, int, int, int] | Drop:
@@ -513,7 +545,13 @@ def _check_header(datagram: bytes) -> tuple[int, int, int, int, int] | Drop:
         return Drop(DropReason.BAD_TYPE, key_id)
     if direction not in allowed:
         return Drop(DropReason.BAD_DIRECTION, key_id)
-    if HEADER_LEN + length + TAG_LEN != size or not _payload_length_ok(msg_type, length):
+    if HEADER_LEN + length + TAG_LEN != size:
+        return Drop(DropReason.BAD_LENGTH, key_id)
+    if msg_type == _CONTROL_TYPE:
+        values_len = length - _CONTROL_HEAD.size
+        if values_len < 8 or values_len % 8:
+            return Drop(DropReason.BAD_LENGTH, key_id)
+    elif length != _FIXED_LEN[msg_type]:
         return Drop(DropReason.BAD_LENGTH, key_id)
     return msg_type, direction, key_id, counter, length
 
@@ -528,7 +566,7 @@ def peek_key_id(datagram: bytes) -> int | Drop:
     return checked if isinstance(checked, Drop) else checked[2]
 
 
-def open_datagram(datagram: bytes, keys: Mapping[int, bytes], expect: Direction) -> Packet | Drop:
+def open_datagram(datagram: bytes, keys: Mapping[int, TagKey], expect: Direction) -> Packet | Drop:
     """Parse and authenticate a datagram. Never raises.
 
     Parameters
@@ -536,7 +574,7 @@ def open_datagram(datagram: bytes, keys: Mapping[int, bytes], expect: Direction)
     datagram
         Raw bytes as received.
     keys
-        Key id to secret.
+        Key id to keyed secret.
     expect
         The direction this receiver accepts (edges accept DOWN, the cloud UP).
 
@@ -556,7 +594,7 @@ def open_datagram(datagram: bytes, keys: Mapping[int, bytes], expect: Direction)
     if key is None:
         return Drop(DropReason.UNKNOWN_KEY, key_id)
     end = HEADER_LEN + length
-    if not hmac.compare_digest(_tag(key, datagram[:end]), datagram[end:]):
+    if not hmac.compare_digest(key.tag(datagram[:end]), datagram[end:]):
         return Drop(DropReason.BAD_TAG, key_id)
     try:
         message = _decode_payload(msg_type, datagram[HEADER_LEN:end])

@@ -26,10 +26,13 @@ from common.protocol import (
     Reject,
     RejectReason,
     Sample,
+    TagKey,
     open_datagram,
     seal,
 )
 from common.replay import ReplayWindow, SendCounter
+
+_NEVER = float("inf")
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,11 +171,11 @@ class EdgeSession:
         if echo_window < 1:
             raise ValueError(f"echo window must be >= 1, got {echo_window}")
         self._hello_msg = Hello(node_id, internal, sample_period_us, software)
-        # Seal once now so that a bad identity or tuple fails here, not at the first timer.
-        seal(self._hello_msg, key_id=key_id, counter=1, key=key, direction=Direction.UP)
         self._key_id = key_id
-        self._key = key
-        self._keys: Mapping[int, bytes] = {key_id: key}
+        self._key = TagKey(key)
+        # Seal once now so that a bad identity or tuple fails here, not at the first timer.
+        seal(self._hello_msg, key_id=key_id, counter=1, key=self._key, direction=Direction.UP)
+        self._keys: Mapping[int, TagKey] = {key_id: self._key}
         self._cloud = cloud
         self._internal = internal
         self._counter = SendCounter(counter_epoch)
@@ -259,10 +262,12 @@ class EdgeSession:
         """When :meth:`poll` next has something to send, or None."""
         if not self._started or self._closed:
             return None
-        due = self._refresh_at if self.bound else float("inf")
-        if self._retry_at is not None:
-            due = min(due, self._retry_at)
-        return None if due == float("inf") else due
+        # Asked after every tick and datagram: plain comparisons, no property or min call.
+        retry = self._retry_at
+        due = self._refresh_at if self._params is not None else _NEVER
+        if retry is not None and retry < due:
+            return retry
+        return None if due == _NEVER else due
 
     def poll(self, now: float) -> list[bytes]:
         """The datagrams whose timers are due at ``now`` (at most one HELLO)."""
@@ -300,7 +305,8 @@ class EdgeSession:
 
     def receive(self, datagram: bytes, source: NetTuple, now: float) -> list[Event]:
         """Process one datagram. Never raises on bad input."""
-        if source != self._cloud:
+        # The daemon passes the tuple it was given for its connected socket: identity first.
+        if source is not self._cloud and source != self._cloud:
             return self._drop(DropReason.WRONG_PEER)
         opened = open_datagram(datagram, self._keys, Direction.DOWN)
         if isinstance(opened, Drop):

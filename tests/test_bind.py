@@ -42,6 +42,7 @@ from common.protocol import (
     RejectReason,
     Sample,
     Source,
+    TagKey,
     open_datagram,
     seal,
 )
@@ -63,7 +64,7 @@ class FakeEdge:
     def __init__(self, node_id: int, epoch: int = 1) -> None:
         self.node_id = node_id
         self.key_id = 1000 + node_id
-        self.key = KEYS[self.key_id][1]
+        self.key = TagKey(KEYS[self.key_id][1])
         self.counter = SendCounter(epoch)
         self.k = 0
 
@@ -385,7 +386,11 @@ def test_unauthenticated_packets_never_allocate_a_bind() -> None:
     assert ep.receive(bytes(forged), at(5000), 0.0) == [Dropped(DropReason.BAD_TAG, at(5000), 1001)]
     assert ep.receive(b"\x00" * 5, at(5000), 0.0) == [Dropped(DropReason.TRUNCATED, at(5000), None)]
     stranger = seal(
-        Hello(9, INTERNAL, 20_000, ""), key_id=77, counter=1, key=b"k" * 32, direction=Direction.UP
+        Hello(9, INTERNAL, 20_000, ""),
+        key_id=77,
+        counter=1,
+        key=TagKey(b"k" * 32),
+        direction=Direction.UP,
     )
     assert ep.receive(stranger, at(5000), 0.0) == [Dropped(DropReason.UNKNOWN_KEY, at(5000), 77)]
     assert len(ep.table) == 0 and ep.table.created == 0
@@ -427,7 +432,9 @@ def test_flood_of_100k_unauthenticated_packets_from_random_tuples() -> None:
         bad = bytearray(edge.sample())
         bad[-3] ^= 0x40
         forged.append(bytes(bad))
-    unknown = seal(Keepalive(0), key_id=4242, counter=1, key=b"x" * 32, direction=Direction.UP)
+    unknown = seal(
+        Keepalive(0), key_id=4242, counter=1, key=TagKey(b"x" * 32), direction=Direction.UP
+    )
     table_before = {n: ep.table.get(n) for n in edges}
     slots_before = ep.limiter.slots
 

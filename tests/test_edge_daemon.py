@@ -498,6 +498,14 @@ assert asyncio.run(asyncio.sleep(0, "ok")) == "ok"
 # RFC 4231, test case 2.
 tag = hmac.digest(b"Jefe", b"what do ya want for nothing?", "sha256").hex()
 assert tag == "5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843", tag
+# The protocol's keyed HMAC on the interpreter's own SHA-256: the same tags.
+from common.protocol import TagKey
+assert sys.modules["_hashlib"] is None
+assert TagKey(b"Jefe").tag(b"what do ya want for nothing?").hex() == tag[:32]
+key = TagKey(bytes(range(100)))
+for n in (0, 1, 63, 64, 65, 1200):
+    data = bytes(range(256)) * 5
+    assert key.tag(data[:n]) == hmac.new(bytes(range(100)), data[:n], "sha256").digest()[:16]
 try:
     import ssl
 except ImportError:

@@ -40,6 +40,7 @@ from common.protocol import (
     RejectReason,
     Sample,
     Source,
+    TagKey,
     open_datagram,
 )
 from common.session import Bound, ControlReceived, EdgeSession, Rejected
@@ -363,7 +364,7 @@ def test_shutdown_says_goodbye_to_bound_nodes_only(tmp_path: Path) -> None:
     out = rig.front.goodbyes(rig.now)
     assert len(out) == 1 and out[0][1] == rig.tuples[1]
     node = rig.config.nodes[0]
-    opened = open_datagram(out[0][0], {node.key_id: node.key_file.secret}, Direction.DOWN)
+    opened = open_datagram(out[0][0], {node.key_id: TagKey(node.key_file.secret)}, Direction.DOWN)
     assert isinstance(opened, Packet) and isinstance(opened.message, Goodbye)
 
 

@@ -27,7 +27,7 @@ import pytest
 from pool_config import BIN, Pool, in_ddpc, poll, serve_pool, write_config
 
 from cloud_pool.fake_edge import FakeEdgeFleet, NodeRecord, quantile
-from common.protocol import Direction, Mode, NetTuple, Source, seal
+from common.protocol import Direction, Mode, NetTuple, Source, TagKey, seal
 from common.protocol import Sample as SampleMsg
 
 LIFETIME_S = 3.0
@@ -172,15 +172,17 @@ def _unauthenticated(pool: Pool, rng: random.Random, n: int, bound_key_id: int) 
     """Garbage of every kind: random, truncated, unknown key, known key with a bad tag."""
     node = pool.config.nodes[0]
     sample = SampleMsg(1, 1, 0.0, 0.1, -1, -1, 0, 0, -1, Mode.PID, Source.NONE)
-    forged = seal(sample, key_id=node.key_id, counter=1, key=b"x" * 32, direction=Direction.UP)
-    unknown = seal(sample, key_id=999_999, counter=1, key=b"y" * 32, direction=Direction.UP)
+    forged = seal(
+        sample, key_id=node.key_id, counter=1, key=TagKey(b"x" * 32), direction=Direction.UP
+    )
+    unknown = seal(sample, key_id=999_999, counter=1, key=TagKey(b"y" * 32), direction=Direction.UP)
     kinds = [
         lambda: rng.randbytes(rng.randrange(0, 300)),
         lambda: forged[: rng.randrange(0, len(forged))],
         lambda: unknown,
         lambda: forged[:-1] + bytes([forged[-1] ^ 1]),
         lambda: seal(sample, key_id=bound_key_id, counter=rng.randrange(2, 2**40),
-                     key=b"z" * 32, direction=Direction.UP),
+                     key=TagKey(b"z" * 32), direction=Direction.UP),
     ]  # fmt: skip
     return [kinds[i % len(kinds)]() for i in range(n)]
 

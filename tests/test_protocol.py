@@ -47,6 +47,7 @@ from common.protocol import (
     RejectReason,
     Sample,
     Source,
+    TagKey,
     check_horizon,
     open_datagram,
     peek_key_id,
@@ -58,6 +59,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 UP, DOWN = Direction.UP, Direction.DOWN
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
+TAG_KEY = TagKey(KEY)
 KEY_ID = 7
 
 # --- the specification, as docs/protocol.md states it ---------------------------------
@@ -95,9 +97,10 @@ def sign(msg_type: int, direction: int, payload: bytes, *, counter: int = 1) -> 
     return header + payload + hmac.new(KEY, header + payload, "sha256").digest()[:16]
 
 
-def keys(mapping: Mapping[int, bytes] | None = None) -> Mapping[int, bytes]:
+def keys(mapping: Mapping[int, bytes] | None = None) -> Mapping[int, TagKey]:
     """A read-only key table, so that any write by the decoder would raise."""
-    return MappingProxyType(dict(mapping if mapping is not None else {KEY_ID: KEY}))
+    secrets = mapping if mapping is not None else {KEY_ID: KEY}
+    return MappingProxyType({key_id: TagKey(secret) for key_id, secret in secrets.items()})
 
 
 # --- strategies -----------------------------------------------------------------------
@@ -189,7 +192,7 @@ def sealed(draw: st.DrawFn) -> tuple[bytes, Packet, bytes]:
     direction = draw(st.sampled_from(sorted(ALLOWED[type(msg)])))
     key = draw(st.binary(min_size=32, max_size=32))
     key_id, counter = draw(u32), draw(u64)
-    datagram = seal(msg, key_id=key_id, counter=counter, key=key, direction=direction)
+    datagram = seal(msg, key_id=key_id, counter=counter, key=TagKey(key), direction=direction)
     return datagram, Packet(key_id, counter, direction, msg), key
 
 
@@ -226,7 +229,8 @@ def example_messages() -> list[tuple[Message, Direction]]:
 
 def example_datagrams() -> list[tuple[bytes, Direction]]:
     return [
-        (seal(m, key_id=KEY_ID, counter=99, key=KEY, direction=d), d) for m, d in example_messages()
+        (seal(m, key_id=KEY_ID, counter=99, key=TAG_KEY, direction=d), d)
+        for m, d in example_messages()
     ]
 
 
@@ -254,7 +258,7 @@ def test_control_round_trip_at_every_horizon() -> None:
     for n in range(1, MAX_HORIZON + 1):
         values = tuple(extremes[:n]) + tuple(rng.uniform(-1e6, 1e6) for _ in range(n - 5))
         msg = Control(n, 2, 3, 4, Mode.DDPC, n % 2 == 0, 0.2, values[:n])
-        datagram = seal(msg, key_id=KEY_ID, counter=n, key=KEY, direction=DOWN)
+        datagram = seal(msg, key_id=KEY_ID, counter=n, key=TAG_KEY, direction=DOWN)
         assert len(datagram) == HEADER_LEN + CONTROL_HEAD_LEN + 8 * n + TAG_LEN
         assert open_datagram(datagram, keys(), DOWN) == Packet(KEY_ID, n, DOWN, msg)
 
@@ -277,7 +281,7 @@ def test_wire_layout_is_the_documented_one() -> None:
     msg = Sample(1, 2, 0.5, -1.5, -1, 3, 4, -5, 6, Mode.FALLBACK, Source.EXHAUSTED, 1)
     payload = struct.pack("!QQddiiIiiBBq", 1, 2, 0.5, -1.5, -1, 3, 4, -5, 6, 2, 2, 1)
     assert len(payload) == PAYLOAD_LEN[Sample]
-    assert seal(msg, key_id=KEY_ID, counter=9, key=KEY, direction=UP) == sign(
+    assert seal(msg, key_id=KEY_ID, counter=9, key=TAG_KEY, direction=UP) == sign(
         3, 0, payload, counter=9
     )
 
@@ -287,7 +291,7 @@ def test_sample_answered_k_defaults_to_none_yet_and_is_last() -> None:
     msg = Sample(1, 2, 0.0, 0.0, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE)
     assert msg.answered_k == -1
     assert Sample.__match_args__[-1] == "answered_k"
-    payload = seal(msg, key_id=KEY_ID, counter=1, key=KEY, direction=UP)[HEADER_LEN:-TAG_LEN]
+    payload = seal(msg, key_id=KEY_ID, counter=1, key=TAG_KEY, direction=UP)[HEADER_LEN:-TAG_LEN]
     assert payload[-8:] == b"\xff" * 8  # -1 as a big-endian i64, at payload offset 54
 
 
@@ -296,13 +300,47 @@ def test_sample_answered_k_defaults_to_none_yet_and_is_last() -> None:
 def test_seal_enforces_the_direction_table(msg_type: type, direction: Direction) -> None:
     msg = next(m for m, _ in example_messages() if type(m) is msg_type)
     if direction in ALLOWED[msg_type]:
-        seal(msg, key_id=KEY_ID, counter=1, key=KEY, direction=direction)
+        seal(msg, key_id=KEY_ID, counter=1, key=TAG_KEY, direction=direction)
     else:
         with pytest.raises(ValueError, match="cannot travel"):
-            seal(msg, key_id=KEY_ID, counter=1, key=KEY, direction=direction)
+            seal(msg, key_id=KEY_ID, counter=1, key=TAG_KEY, direction=direction)
 
 
 # --- authentication and header checks ------------------------------------------------
+
+
+# RFC 4231 test cases 2 (a short key) and 6 (a key longer than the block, hashed first).
+RFC_4231 = [
+    (
+        b"Jefe",
+        b"what do ya want for nothing?",
+        "5bdcc146bf60754e6a042426089575c75a003f089d2739839dec58b964ec3843",
+    ),
+    (
+        b"\xaa" * 131,
+        b"Test Using Larger Than Block-Size Key - Hash Key First",
+        "60e431591ee0b67f0d8a26aacbf5b77f8e0bc6213728c5140546040f0ee37f54",
+    ),
+]
+
+
+@pytest.mark.parametrize(("secret", "data", "hmac_sha256"), RFC_4231)
+def test_tag_key_gives_the_rfc_4231_tags(secret: bytes, data: bytes, hmac_sha256: str) -> None:
+    assert TagKey(secret).tag(data).hex() == hmac_sha256[: 2 * TAG_LEN]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=200), st.lists(st.binary(max_size=MAX_DATAGRAM), min_size=1, max_size=4))
+def test_tag_key_matches_hmac_for_any_key_and_message(secret: bytes, messages: list[bytes]) -> None:
+    key = TagKey(secret)
+    # Several messages on one key: tagging must leave the keyed states as they were.
+    for data in messages:
+        assert key.tag(data) == hmac.new(secret, data, "sha256").digest()[:TAG_LEN]
+
+
+def test_tag_key_does_not_show_its_secret() -> None:
+    secret = bytes(range(0x41, 0x61))
+    assert secret.hex() not in repr(TagKey(secret)) and "ABC" not in repr(TagKey(secret))
 
 
 @settings(max_examples=200, deadline=None)
@@ -348,7 +386,7 @@ def test_reserved_byte_is_authenticated_but_not_interpreted() -> None:
 
 def test_reflected_keepalive_does_not_authenticate() -> None:
     """Rewriting the direction byte of an edge's keepalive does not make it the cloud's."""
-    up = bytearray(seal(Keepalive(1), key_id=KEY_ID, counter=3, key=KEY, direction=UP))
+    up = bytearray(seal(Keepalive(1), key_id=KEY_ID, counter=3, key=TAG_KEY, direction=UP))
     up[4] = DOWN
     assert open_datagram(bytes(up), keys(), DOWN) == Drop(DropReason.BAD_TAG, KEY_ID)
 
@@ -551,11 +589,11 @@ def test_hand_signed_valid_payloads_are_accepted() -> None:
 def test_horizon_limit_is_140_and_the_largest_control_fits() -> None:
     assert MAX_HORIZON == (MAX_DATAGRAM - HEADER_LEN - CONTROL_HEAD_LEN - TAG_LEN) // 8 == 140
     largest = Control(0, 0, 0, 0, Mode.DDPC, False, 0.2, (1.0,) * MAX_HORIZON)
-    assert len(seal(largest, key_id=1, counter=1, key=KEY, direction=DOWN)) <= MAX_DATAGRAM
+    assert len(seal(largest, key_id=1, counter=1, key=TAG_KEY, direction=DOWN)) <= MAX_DATAGRAM
     assert HEADER_LEN + CONTROL_HEAD_LEN + 8 * (MAX_HORIZON + 1) + TAG_LEN > MAX_DATAGRAM
     too_big = Control(0, 0, 0, 0, Mode.DDPC, False, 0.2, (1.0,) * (MAX_HORIZON + 1))
     with pytest.raises(ValueError, match=rf"1\.\.{MAX_HORIZON}\b"):
-        seal(too_big, key_id=1, counter=1, key=KEY, direction=DOWN)
+        seal(too_big, key_id=1, counter=1, key=TAG_KEY, direction=DOWN)
 
 
 @pytest.mark.parametrize("horizon", [0, -1, MAX_HORIZON + 1, 1000])
@@ -606,18 +644,18 @@ def test_encoding_an_invalid_message_raises_value_error(
     msg: Message, direction: Direction, match: str
 ) -> None:
     with pytest.raises(ValueError, match=match):
-        seal(msg, key_id=KEY_ID, counter=1, key=KEY, direction=direction)
+        seal(msg, key_id=KEY_ID, counter=1, key=TAG_KEY, direction=direction)
 
 
 @pytest.mark.parametrize(("key_id", "counter"), [(-1, 0), (2**32, 0), (0, -1), (0, 2**64)])
 def test_header_fields_out_of_range_raise(key_id: int, counter: int) -> None:
     with pytest.raises(ValueError, match="key_id or counter"):
-        seal(CTRL, key_id=key_id, counter=counter, key=KEY, direction=DOWN)
+        seal(CTRL, key_id=key_id, counter=counter, key=TAG_KEY, direction=DOWN)
 
 
 def test_sealing_a_non_message_is_a_type_error() -> None:
     with pytest.raises(TypeError, match="not a protocol message"):
-        seal(object(), key_id=KEY_ID, counter=1, key=KEY, direction=UP)  # type: ignore[arg-type]
+        seal(object(), key_id=KEY_ID, counter=1, key=TAG_KEY, direction=UP)  # type: ignore[arg-type]
 
 
 # --- fuzzing: every decoder returns a typed result and never raises ---------------------
@@ -643,8 +681,9 @@ FUZZ_KEYS = {KEY_ID: KEY, 0: OTHER_KEY}
 @given(st.binary(max_size=MAX_DATAGRAM + 100))
 def test_fuzz_random_bytes(datagram: bytes) -> None:
     table = keys(FUZZ_KEYS)
+    before = dict(table)
     assert isinstance(check_never_raises(datagram, table), Drop)
-    assert dict(table) == FUZZ_KEYS
+    assert dict(table) == before
 
 
 @settings(max_examples=2000, deadline=None)
@@ -664,8 +703,9 @@ def test_fuzz_random_bytes(datagram: bytes) -> None:
 )
 def test_fuzz_plausible_header_random_rest(header: bytes, rest: bytes) -> None:
     table = keys(FUZZ_KEYS)
+    before = dict(table)
     assert isinstance(check_never_raises(header + rest, table), Drop)
-    assert dict(table) == FUZZ_KEYS
+    assert dict(table) == before
 
 
 @st.composite
@@ -695,8 +735,9 @@ def mutated(draw: st.DrawFn) -> bytes:
 def test_fuzz_mutated_valid_datagrams(datagram: bytes) -> None:
     # The keys of sealed() are random, so none of these can authenticate here.
     table = keys(FUZZ_KEYS)
+    before = dict(table)
     assert isinstance(check_never_raises(datagram, table), Drop)
-    assert dict(table) == FUZZ_KEYS
+    assert dict(table) == before
 
 
 @settings(max_examples=2000, deadline=None)
@@ -724,14 +765,16 @@ def test_fuzz_authenticated_random_payloads(
     two different datagrams carry the same message.
     """
     table = keys(FUZZ_KEYS)
+    before = dict(table)
     datagram = sign(msg_type, direction, payload)
     result = check_never_raises(datagram, table)
     if isinstance(result, Packet):
         assert result.counter == 1 and result.key_id == KEY_ID
         assert (
-            seal(result.message, key_id=KEY_ID, counter=1, key=KEY, direction=direction) == datagram
+            seal(result.message, key_id=KEY_ID, counter=1, key=TAG_KEY, direction=direction)
+            == datagram
         )
-    assert dict(table) == FUZZ_KEYS
+    assert dict(table) == before
 
 
 def test_fuzz_seeded_cheap_mutations() -> None:
@@ -740,6 +783,7 @@ def test_fuzz_seeded_cheap_mutations() -> None:
     bases = [d for d, _ in example_datagrams()]
     originals = set(bases)
     table = keys({KEY_ID: KEY, KEY_ID ^ 1: OTHER_KEY})
+    before = dict(table)
     accepted = 0
     for _ in range(100_000):
         datagram = bytearray(rng.choice(bases))
@@ -767,7 +811,7 @@ def test_fuzz_seeded_cheap_mutations() -> None:
                 accepted += 1
             else:
                 assert type(result) is Drop and isinstance(result.reason, DropReason)
-    assert dict(table) == {KEY_ID: KEY, KEY_ID ^ 1: OTHER_KEY}
+    assert dict(table) == before
     # Some mutations are no-ops (a byte set to its own value, a splice with itself).
     assert 0 < accepted < 20_000
 
@@ -905,7 +949,7 @@ def test_doc_peer_interoperates_with_the_codec() -> None:
         Sample(1000, 5 * 10**9, 0.25, 0.1875, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE),
     )
     msg = Control(1000, 5 * 10**9, 6, 7, Mode.DDPC, True, 0.2, (0.5, -0.25, 1.0))
-    down = seal(msg, key_id=KEY_ID, counter=18, key=KEY, direction=DOWN)
+    down = seal(msg, key_id=KEY_ID, counter=18, key=TAG_KEY, direction=DOWN)
     assert peer["open_control"](KEY, KEY_ID, down) == (18, 1000, 0.2, (0.5, -0.25, 1.0))
     assert peer["open_control"](OTHER_KEY, KEY_ID, down) is None
     assert peer["open_control"](KEY, KEY_ID + 1, down) is None
@@ -965,7 +1009,7 @@ def test_doc_type_table_matches_the_code() -> None:
         assert size == expected
     # The messages really use those type bytes.
     for msg, direction in example_messages():
-        datagram = seal(msg, key_id=KEY_ID, counter=1, key=KEY, direction=direction)
+        datagram = seal(msg, key_id=KEY_ID, counter=1, key=TAG_KEY, direction=direction)
         assert MsgType(datagram[3]).name in TYPE_NAMES
         assert TYPE_NAMES[MsgType(datagram[3]).name] is type(msg)
 

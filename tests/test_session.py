@@ -31,6 +31,7 @@ from common.protocol import (
     RejectReason,
     Sample,
     Source,
+    TagKey,
     open_datagram,
 )
 from common.session import (
@@ -153,7 +154,7 @@ def answer(s: Sample, k: int | None = None) -> Control:
 
 
 def is_hello(datagram: bytes) -> bool:
-    opened = open_datagram(datagram, {KEY_ID: KEY}, Direction.UP)
+    opened = open_datagram(datagram, {KEY_ID: TagKey(KEY)}, Direction.UP)
     return isinstance(opened, Packet) and isinstance(opened.message, Hello)
 
 
