@@ -99,12 +99,21 @@ class ActuatorLimits:
         change is first limited to ``max_rate * dt_s``; the position limits are
         applied last so they hold whatever ``previous`` was.
         """
+        # Comparisons rather than min/max calls: up to two clamps a tick. Equal to
+        # min(max(u, lo), hi) for every float, signed zeros and a NaN bound included.
         if math.isnan(u):
             u = self.safe
         if previous is not None and dt_s is not None and math.isfinite(previous):
             step = self.max_rate * dt_s
-            u = min(max(u, previous - step), previous + step)
-        return min(max(u, self.u_min), self.u_max)
+            if u < previous - step:
+                u = previous - step
+            elif u > previous + step:
+                u = previous + step
+        if u < self.u_min:
+            return self.u_min
+        if u > self.u_max:
+            return self.u_max
+        return u
 
 
 class OfferStatus(enum.Enum):
@@ -241,6 +250,7 @@ class Compensator:
         if silence_limit_ns is not None and silence_limit_ns <= 0:
             raise ValueError(f"silence limit must be positive, got {silence_limit_ns} ns")
         self.sample_period_ns = sample_period_ns
+        self._period_s = sample_period_ns / 1e9
         self.limits = limits
         self.policy = policy
         self.silence_limit_ns = silence_limit_ns
@@ -258,8 +268,9 @@ class Compensator:
         return CompensatorCounters(**self._counts)
 
     @property
-    def _period_s(self) -> float:
-        return self.sample_period_ns / 1e9
+    def losses(self) -> int:
+        """:attr:`CompensatorCounters.losses` without the snapshot (read every tick)."""
+        return self._counts["losses"]
 
     @property
     def held(self) -> Control | None:
@@ -343,30 +354,35 @@ class Compensator:
             self._unused = False
         fresh = self._unused
         self._unused = False
-        if held is not None and not fresh:
-            self._counts["losses"] += 1
-        safe = self.limits.clamp(self.limits.safe, previous_u, self._period_s)
+        limits = self.limits
         if held is None:
+            safe = limits.clamp(limits.safe, previous_u, self._period_s)
             return Choice(k, safe, Source.NONE, None, None, None, None, None, True, False)
+        counts = self._counts
+        if not fresh:
+            counts["losses"] += 1
 
         index = self._element_index(k, held, fresh)
         values = held.control.values
         silent = self.is_silent(now_ns)
-        if silent:
-            self._counts["silent"] += 1
-            source = Source.NONE
-        elif index >= len(values):
-            self._counts["exhausted"] += 1
-            source = Source.EXHAUSTED
+        if silent or index >= len(values):
+            if silent:
+                counts["silent"] += 1
+                source = Source.NONE
+            else:
+                counts["exhausted"] += 1
+                source = Source.EXHAUSTED
+            u, clamped = limits.clamp(limits.safe, previous_u, self._period_s), False
         else:
-            source = Source.FRESH if fresh else Source.CONTINUED
-            self._counts["fresh" if fresh else "continued"] += 1
-        if source in (Source.FRESH, Source.CONTINUED):
+            if fresh:
+                counts["fresh"] += 1
+                source = Source.FRESH
+            else:
+                counts["continued"] += 1
+                source = Source.CONTINUED
             raw = values[index]
-            u = self.limits.clamp(raw, previous_u, self._period_s)
+            u = limits.clamp(raw, previous_u, self._period_s)
             clamped = u != raw
-        else:
-            u, clamped = safe, False
         return Choice(
             k,
             u,

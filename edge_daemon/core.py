@@ -176,8 +176,9 @@ class EdgeCore:
         """Choose and report the input of tick ``k`` given the measurement ``y(k)``."""
         self.counters.ticks += 1
         choice = self.compensator.choose(k, now_ns, self._u_prev)
-        limits = self.compensator.limits
-        if choice.source in (Source.FRESH, Source.CONTINUED):
+        source = choice.source
+        from_cloud = source is Source.FRESH or source is Source.CONTINUED
+        if from_cloud:
             assert choice.mode is not None
             u, mode = choice.u, choice.mode
             # Keep the fallback's state consistent with what the plant gets.
@@ -187,7 +188,7 @@ class EdgeCore:
                 # Taking over from the cloud (start-up is not counted as a fallback).
                 self.counters.fallback_entries += 1
             self.counters.fallback_ticks += 1
-            u = limits.clamp(
+            u = self.compensator.limits.clamp(
                 self.fallback.update(self.reference, y, self._dt), self._u_prev, self._dt
             )
             mode = Mode.FALLBACK
@@ -197,19 +198,18 @@ class EdgeCore:
 
         datagrams: list[bytes] = []
         if self.session.bound:
-            applied = choice.index if choice.source in (Source.FRESH, Source.CONTINUED) else None
             sample = Sample(
                 k=k,
                 t_send_ns=now_ns,
                 u=u,
                 y=y,
                 delay_us=_us(self._delay_ns),
-                tau=-1 if applied is None else applied,
-                losses=min(self.compensator.counters.losses, _U32_MAX),
+                tau=choice.index if from_cloud and choice.index is not None else -1,
+                losses=min(self.compensator.losses, _U32_MAX),
                 jitter_us=_us(jitter_ns),
                 serial_rtt_us=_us(serial_rtt_ns),
                 mode=mode,
-                source=choice.source,
+                source=source,
                 answered_k=self._answered_k,
             )
             datagrams.append(self.session.sample(sample, now_ns / _NS))
@@ -224,5 +224,5 @@ class EdgeCore:
         nat = f" via {mapped}" if mapped is not None and mapped != self.session.internal else ""
         return (
             f"{self._mode.name} {bound}{nat}, delay {delay}, "
-            f"losses {self.compensator.counters.losses}, fallbacks {self.counters.fallback_entries}"
+            f"losses {self.compensator.losses}, fallbacks {self.counters.fallback_entries}"
         )

@@ -113,6 +113,12 @@ _PAYLOAD_LEN: Final[dict[FrameType, int]] = {
     FrameType.REPORT: _REPORT.size,
 }
 assert max(_PAYLOAD_LEN.values()) <= MAX_PAYLOAD
+#: LEN and TYPE of each frame type, built once (the CRC covers them with the payload).
+_COMMAND_HEAD: Final = bytes((_COMMAND.size, FrameType.COMMAND))
+_PING_HEAD: Final = bytes((_U32.size, FrameType.PING))
+_SAFE_HEAD: Final = bytes((_U32.size, FrameType.SAFE))
+_REPORT_HEAD: Final = bytes((_REPORT.size, FrameType.REPORT))
+_CRC: Final = struct.Struct("<H")
 
 
 # --- CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no xorout) -----
@@ -174,30 +180,31 @@ def encode(frame: Frame) -> bytes:
         If a field does not fit the protocol (sequence number outside u32, angle or
         position non-finite or beyond ``ANGLE_LIMIT_URAD`` / ``POSITION_LIMIT_UM``,
         status beyond 16 bits). Callers clamp before encoding, so this is a bug.
+    TypeError
+        If ``frame`` is not a frame.
     """
-    _check_seq(frame.seq)
-    match frame:
-        case Command(seq=seq, angle_rad=angle):
-            kind = FrameType.COMMAND
-            payload = _COMMAND.pack(seq, _to_micro(angle, ANGLE_LIMIT_URAD, "angle"))
-        case Ping(seq=seq):
-            kind = FrameType.PING
-            payload = _U32.pack(seq)
-        case Safe(seq=seq):
-            kind = FrameType.SAFE
-            payload = _U32.pack(seq)
-        case Report(seq=seq, position_m=position, angle_rad=angle, status=status):
-            if not 0 <= status <= 0xFFFF:
-                raise ValueError(f"status {status!r} does not fit 16 bits")
-            kind = FrameType.REPORT
-            payload = _REPORT.pack(
-                seq,
-                _to_micro(position, POSITION_LIMIT_UM, "position"),
-                _to_micro(angle, ANGLE_LIMIT_URAD, "angle"),
-                int(status),
-            )
-    body = bytes((len(payload), kind)) + payload
-    return SYNC + body + crc_hqx(body, 0xFFFF).to_bytes(2, "little")  # crc16_ccitt_false
+    seq = frame.seq
+    _check_seq(seq)
+    if type(frame) is Command:
+        angle = _to_micro(frame.angle_rad, ANGLE_LIMIT_URAD, "angle")
+        body = _COMMAND_HEAD + _COMMAND.pack(seq, angle)
+    elif type(frame) is Ping:
+        body = _PING_HEAD + _U32.pack(seq)
+    elif type(frame) is Safe:
+        body = _SAFE_HEAD + _U32.pack(seq)
+    elif type(frame) is Report:
+        status = frame.status
+        if not 0 <= status <= 0xFFFF:
+            raise ValueError(f"status {status!r} does not fit 16 bits")
+        body = _REPORT_HEAD + _REPORT.pack(
+            seq,
+            _to_micro(frame.position_m, POSITION_LIMIT_UM, "position"),
+            _to_micro(frame.angle_rad, ANGLE_LIMIT_URAD, "angle"),
+            int(status),
+        )
+    else:
+        raise TypeError(f"not a drive frame: {frame!r}")
+    return SYNC + body + _CRC.pack(crc_hqx(body, 0xFFFF))  # crc16_ccitt_false
 
 
 # --- decoding (their side: violations are counted) --------------------------------
@@ -252,31 +259,37 @@ _FRAME_TYPES: Final[dict[int, FrameType]] = {kind.value: kind for kind in FrameT
 #: Status words made of defined bits, built once (IntFlag's constructor is slow per frame);
 #: a word with reserved bits set is built as it comes, so the table stays 64 entries.
 _STATUSES: Final = tuple(Status(bits) for bits in range(1 << len(Status)))
+_STATUS_WORDS: Final = len(_STATUSES)
+
+
+#: The TYPE and LEN of the one frame the edge receives, as ints for the decoder's first test.
+_REPORT_KIND: Final = int(FrameType.REPORT)
+_REPORT_LEN: Final = _REPORT.size
 
 
 def _decode_payload(kind: int, buf: bytearray, length: int) -> Frame | DropReason:
     """Decode the payload of the CRC-valid frame at the start of ``buf``."""
+    if kind == _REPORT_KIND and length == _REPORT_LEN:  # first: two a tick
+        seq, position, angle, bits = _REPORT.unpack_from(buf, HEADER_LEN)
+        if not (
+            -POSITION_LIMIT_UM <= position <= POSITION_LIMIT_UM
+            and -ANGLE_LIMIT_URAD <= angle <= ANGLE_LIMIT_URAD
+        ):
+            return DropReason.OUT_OF_RANGE
+        status = _STATUSES[bits] if bits < _STATUS_WORDS else Status(bits)
+        return Report(seq, position / _MICRO, angle / _MICRO, status)
     frame_type = _FRAME_TYPES.get(kind)
     if frame_type is None:
         return DropReason.UNKNOWN_TYPE
     if length != _PAYLOAD_LEN[frame_type]:
-        return DropReason.BAD_LENGTH
-    match frame_type:
-        case FrameType.REPORT:  # first: the one frame the edge receives
-            seq, position, angle, bits = _REPORT.unpack_from(buf, HEADER_LEN)
-            if abs(position) > POSITION_LIMIT_UM or abs(angle) > ANGLE_LIMIT_URAD:
-                return DropReason.OUT_OF_RANGE
-            status = _STATUSES[bits] if bits < len(_STATUSES) else Status(bits)
-            return Report(seq, position / _MICRO, angle / _MICRO, status)
-        case FrameType.COMMAND:
-            seq, angle = _COMMAND.unpack_from(buf, HEADER_LEN)
-            if abs(angle) > ANGLE_LIMIT_URAD:
-                return DropReason.OUT_OF_RANGE
-            return Command(seq, angle / _MICRO)
-        case FrameType.PING:
-            return Ping(_U32.unpack_from(buf, HEADER_LEN)[0])
-        case FrameType.SAFE:
-            return Safe(_U32.unpack_from(buf, HEADER_LEN)[0])
+        return DropReason.BAD_LENGTH  # a REPORT of the right length was decoded above
+    if frame_type is FrameType.COMMAND:
+        seq, angle = _COMMAND.unpack_from(buf, HEADER_LEN)
+        if abs(angle) > ANGLE_LIMIT_URAD:
+            return DropReason.OUT_OF_RANGE
+        return Command(seq, angle / _MICRO)
+    (seq,) = _U32.unpack_from(buf, HEADER_LEN)
+    return Ping(seq) if frame_type is FrameType.PING else Safe(seq)
 
 
 def _crc_ok(buf: bytearray, start: int, span: int) -> bool:
@@ -348,11 +361,11 @@ class FrameParser:
         list of Frame
             The frames completed by ``data``, in line order.
         """
-        self._buf += data
+        buf = self._buf
+        buf += data
         self._bytes_in += len(data)
         frames: list[Frame] = []
-        buf = self._buf
-        while True:
+        while buf:  # the usual chunk is whole frames: it ends here, with no search
             start = buf.find(SYNC)
             if start < 0:
                 # Keep a trailing first sync byte: its partner may be in the next chunk.
@@ -395,6 +408,7 @@ class FrameParser:
             self._bytes_framed += span
             del buf[:span]
             self._hunting = False
+        return frames
 
     def _complete_frame_after(self, offset: int) -> int | None:
         """Start of the first complete, CRC-valid frame at or after ``offset``."""

@@ -76,15 +76,20 @@ class Histogram:
             raise ValueError("need 0 < bin_s < limit_s")
         self._bin = bin_s
         self._bins = array("Q", bytes(8 * (round(limit_s / bin_s) + 1)))
+        self._overflow = len(self._bins) - 1
         self.count = 0
         self.max = 0.0
 
     def add(self, seconds: float) -> None:
         """Count one duration (negative ones count as 0)."""
-        seconds = max(seconds, 0.0)
-        self._bins[min(int(seconds / self._bin), len(self._bins) - 1)] += 1
+        # Comparisons, not min/max calls: three durations a tick.
+        if seconds < 0.0:
+            seconds = 0.0
+        index = int(seconds / self._bin)
+        self._bins[index if index < self._overflow else self._overflow] += 1
         self.count += 1
-        self.max = max(self.max, seconds)
+        if seconds > self.max:
+            self.max = seconds
 
     def quantile(self, q: float) -> float | None:
         """Upper edge of the bin holding the ``q``-quantile (at most the maximum); None if empty."""
@@ -92,11 +97,12 @@ class Histogram:
             return None
         rank = max(1, round(q * self.count))
         seen = 0
-        overflow = len(self._bins) - 1
         for index, n in enumerate(self._bins):
             seen += n
             if seen >= rank:
-                return self.max if index == overflow else min((index + 1) * self._bin, self.max)
+                if index == self._overflow:
+                    return self.max
+                return min((index + 1) * self._bin, self.max)
         return self.max  # not reached: the bins sum to count
 
     def summary_us(self) -> dict[str, int | None]:

@@ -53,12 +53,14 @@ class TickSchedule:
         When ``now`` is past several deadlines, only the newest one is served
         and the others are counted as skipped.
         """
-        due = self.next_deadline
-        if now < due:
+        k = due_k = self._next_k
+        start, period = self.start, self.period
+        if now < start + due_k * period:
             return None
-        k = max(self._next_k, math.floor((now - self.start) / self.period))
-        skipped = k - self._next_k
-        self.skipped += skipped
+        newest = math.floor((now - start) / period)
+        if newest > k:
+            k = newest
+            self.skipped += k - due_k
         self._next_k = k + 1
-        deadline = self.start + k * self.period
-        return Tick(k=k, deadline=deadline, lateness=now - deadline, skipped=skipped)
+        deadline = start + k * period
+        return Tick(k, deadline, now - deadline, k - due_k)

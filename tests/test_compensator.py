@@ -9,8 +9,11 @@ the tick it is meant for, so ``u`` tells which tick's value was applied.
 from __future__ import annotations
 
 import math
+import struct
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from common.compensator import (
     ActuatorLimits,
@@ -273,6 +276,34 @@ LIMITS = ActuatorLimits(u_min=-0.5, u_max=0.8, safe=0.1, max_rate=10.0)
 )
 def test_clamp(u: float, previous: float | None, dt: float | None, out: float) -> None:
     assert LIMITS.clamp(u, previous, dt) == pytest.approx(out)
+
+
+def _clamp_by_min_max(
+    limits: ActuatorLimits, u: float, previous: float | None, dt: float | None
+) -> float:
+    """The clamp as min/max calls: what ActuatorLimits.clamp's comparisons must equal."""
+    if math.isnan(u):
+        u = limits.safe
+    if previous is not None and dt is not None and math.isfinite(previous):
+        step = limits.max_rate * dt
+        u = min(max(u, previous - step), previous + step)
+    return min(max(u, limits.u_min), limits.u_max)
+
+
+@settings(max_examples=500, deadline=None)
+@given(
+    st.floats(),
+    st.none() | st.floats(),
+    st.none() | st.floats(min_value=0.0),
+    st.sampled_from([LIMITS, ActuatorLimits(-0.0, 1.0, 0.0), ActuatorLimits(-1.0, 0.0, -0.0)]),
+)
+def test_clamp_equals_min_max_bit_for_bit(
+    u: float, previous: float | None, dt: float | None, limits: ActuatorLimits
+) -> None:
+    # Signed zeros, infinities, NaN and an infinite or NaN rate step (inf * 0) included.
+    for lim in (limits, ActuatorLimits(limits.u_min, limits.u_max, limits.safe)):
+        got, want = lim.clamp(u, previous, dt), _clamp_by_min_max(lim, u, previous, dt)
+        assert struct.pack("<d", got) == struct.pack("<d", want), (got, want)
 
 
 @pytest.mark.parametrize(
