@@ -88,6 +88,7 @@ class Pid:
 
     def __init__(self, params: PidParams | None = None) -> None:
         self._p = params if params is not None else PidParams()
+        self._tf = self._p.filter_time  # the params are frozen: once, not per sample
         self.reset_to(0.0)
 
     @property
@@ -176,7 +177,7 @@ class Pid:
     def _advance_derivative(self, y: float, dt: float) -> None:
         if self._y_prev is None:
             return
-        tf = self._p.filter_time
+        tf = self._tf
         # Backward Euler of D(s) = -Kd s / (1 + s Tf) acting on y.
         self._derivative = (tf * self._derivative - self._p.kd * (y - self._y_prev)) / (tf + dt)
 

@@ -148,11 +148,6 @@ def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -
 # --- encoding (our side: violations raise) ----------------------------------------
 
 
-def _check_seq(seq: int) -> None:
-    if not 0 <= seq < SEQ_MODULUS:
-        raise ValueError(f"sequence number {seq} outside 0..2**32-1 (wrap it with SEQ_MODULUS)")
-
-
 def _to_micro(value: float, limit: int, what: str) -> int:
     scaled = value * _MICRO
     # Written so that NaN fails too; anything below limit + 0.5 rounds to at most limit.
@@ -184,7 +179,8 @@ def encode(frame: Frame) -> bytes:
         If ``frame`` is not a frame.
     """
     seq = frame.seq
-    _check_seq(seq)
+    if not 0 <= seq < SEQ_MODULUS:
+        raise ValueError(f"sequence number {seq} outside 0..2**32-1 (wrap it with SEQ_MODULUS)")
     if type(frame) is Command:
         angle = _to_micro(frame.angle_rad, ANGLE_LIMIT_URAD, "angle")
         body = _COMMAND_HEAD + _COMMAND.pack(seq, angle)

@@ -7,8 +7,8 @@ libcrypto (about 4 MB resident once initialised), and :mod:`hmac` maps
 libcrypto again through ``_hashlib``. The daemon speaks no TLS, and HMAC-SHA256 needs no
 OpenSSL, so on asyncio's loop :func:`keep_openssl_out` makes both imports fail
 before anything asks for them: asyncio was written for Pythons built without
-ssl, and :mod:`hashlib` and :mod:`hmac` fall back to the interpreter's own
-SHA-256 (RFC 2104 in :mod:`hmac`, the same tags; tags are still compared with
+ssl, and :mod:`hashlib` falls back to the interpreter's own SHA-256, on which
+:class:`common.protocol.TagKey` computes the same HMAC tags (still compared with
 the constant-time :func:`hmac.compare_digest`). ``docs/edge.md`` (Footprint)
 has the figures.
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import struct
+from dataclasses import dataclass
 
 import pytest
 from hypothesis import given, settings
@@ -134,6 +135,18 @@ def test_encode_quantises_or_rejects_angles(angle: float) -> None:
 def test_encoding_a_bad_frame_is_our_bug(frame: Frame) -> None:
     with pytest.raises(ValueError):
         encode(frame)
+
+
+@dataclass(frozen=True)
+class _Beacon:
+    """Has a sequence number, is no frame."""
+
+    seq: int
+
+
+def test_encoding_something_else_than_a_frame_is_a_type_error() -> None:
+    with pytest.raises(TypeError, match="not a drive frame"):
+        encode(_Beacon(0))  # type: ignore[arg-type]
 
 
 # --- drops that pass the CRC ---------------------------------------------------------
