@@ -30,6 +30,7 @@ ever queued: a sample the socket's buffer cannot take is dropped and counted
 from __future__ import annotations
 
 import ipaddress
+import select
 import socket
 import struct
 from dataclasses import dataclass
@@ -51,6 +52,7 @@ _STAMP_FORMATS = {
 }
 _ANCILLARY_BYTES = socket.CMSG_SPACE(16)
 _NS = 1_000_000_000
+_MSG_TRUNC = int(socket.MSG_TRUNC)  # a plain int: IntFlag's & runs in Python
 
 
 class UplinkError(Exception):
@@ -128,6 +130,9 @@ class Uplink:
             raise
         self._sock = sock
         self._stamp = _enable_stamps(sock)
+        # Asked before each read: an empty socket then costs no BlockingIOError.
+        self._ready = select.poll()
+        self._ready.register(sock.fileno(), select.POLLIN)
         name, peer = sock.getsockname(), sock.getpeername()
         #: Our end as the kernel bound it, and the cloud's resolved address.
         self.local = NetTuple(name[0], name[1])
@@ -162,8 +167,10 @@ class Uplink:
         """
         out: list[Datagram] = []
         error: OSError | None = None
-        sock, stamp, counters = self._sock, self._stamp, self.counters
+        sock, stamp, counters, ready = self._sock, self._stamp, self.counters, self._ready
         for _ in range(RECEIVE_BATCH):
+            if not ready.poll(0):  # nothing waiting (an ICMP error shows as POLLERR)
+                break
             try:
                 data, ancillary, flags, _ = sock.recvmsg(RECEIVE_BYTES, _ANCILLARY_BYTES)
             except BlockingIOError:
@@ -172,7 +179,7 @@ class Uplink:
                 counters.errors += 1
                 error = exc
                 continue
-            if flags & socket.MSG_TRUNC:
+            if flags & _MSG_TRUNC:
                 counters.truncated += 1
                 continue
             counters.received += 1
