@@ -13,8 +13,16 @@ is passed to the daemon (``auto``: uvloop when installed).
   pages divided among the processes mapping them, e.g. ``libpython``) and USS
   (pages of this process alone) from ``/proc/PID/smaps_rollup``.
 * CPU: the daemon's time on a CPU (user and system) from
-  ``/proc/PID/schedstat`` (nanoseconds) over the window, divided by the
-  window's wall time: the share of one core.
+  ``/proc/PID/schedstat`` (nanoseconds), divided by wall time: the share of
+  one core, over each of ``--windows`` equal parts of the run; the figure is
+  their median (the host's load moves single windows by several tenths).
+* Floor (the baseline, measured in the same run after the daemon stopped, the
+  drive still running): a process on the same event loop that does nothing but
+  the daemon's two wake-ups a tick (the same timerfd at Ts, and a 3 ms
+  ``poll`` inside each callback, as the wait for the drive's answer), for
+  ``--floor-s`` seconds. What a wake-up costs moves with the machine's state,
+  so the ratio of the daemon's CPU to this floor compares better across runs
+  than the percentage does.
 * Tick jitter: the daemon's own histogram of tick lateness (wake-up minus
   deadline, 10 µs bins), over the whole run, from its ``stats`` line.
 
@@ -29,8 +37,11 @@ The figures are printed as measured, target met or not.
     Resident and peak resident memory at the end of the window.
 ``pss_kib``, ``uss_kib``
     Proportional and unique set size at the end of the window.
-``cpu_percent``
-    CPU over the window, % of one core.
+``cpu_percent``, ``cpu_windows``
+    CPU, % of one core: the median over the windows, and each window's.
+``floor_cpu_percent``, ``cpu_over_floor``
+    The floor's CPU (% of one core; None with ``--floor-s 0``) and the
+    daemon's median divided by it.
 ``jitter_p50_us``, ``jitter_p99_us``, ``jitter_max_us``, ``ticks``, ``skipped``
     Tick lateness quantiles, ticks served and skipped (whole run).
 ``serial_rtt_p50_us``, ``serial_rtt_p99_us``
@@ -52,6 +63,7 @@ import json
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -60,10 +72,36 @@ from pathlib import Path
 
 from common.pid import Pid, PidParams
 from common.protocol import Mode
-from edge_daemon.eventloop import EVENT_LOOPS
+from edge_daemon.eventloop import EVENT_LOOPS, resolve
 from edge_daemon.fake_cloud import FakeCloud, PidAnswer
 
 REPO = Path(__file__).resolve().parents[1]
+#: The floor: the daemon's two wake-ups a tick with nothing in them (argv: loop, Ts ns, seconds).
+FLOOR_PROGRAM = """
+import asyncio, select, sys, time
+from pathlib import Path
+from edge_daemon.timer import PeriodicTimer
+
+def cpu():
+    return int(Path("/proc/self/schedstat").read_text().split()[0])
+
+async def run(period_ns, seconds):
+    loop = asyncio.get_running_loop()
+    answer = select.poll()  # nothing registered: sleeps the full 3 ms, as for a REPORT
+    timer = PeriodicTimer(loop, time.monotonic_ns() + period_ns, period_ns, lambda: answer.poll(3))
+    await asyncio.sleep(1.0)
+    c0, w0 = cpu(), time.monotonic_ns()
+    await asyncio.sleep(seconds)
+    c1, w1 = cpu(), time.monotonic_ns()
+    timer.close()
+    print(100.0 * (c1 - c0) / (w1 - w0))
+
+if sys.argv[1] == "uvloop":
+    import uvloop
+    uvloop.run(run(int(sys.argv[2]), float(sys.argv[3])))
+else:
+    asyncio.run(run(int(sys.argv[2]), float(sys.argv[3])))
+"""
 KEY = bytes(range(32))
 TARGETS = {"rss_kib": 25 * 1024, "cpu_percent": 3.0, "jitter_p99_us": 1000}
 HORIZON = 10
@@ -113,7 +151,22 @@ async def _wait_ready(notify: socket.socket, daemon: asyncio.subprocess.Process)
             raise RuntimeError(f"daemon exited with {daemon.returncode} before READY")
 
 
-async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dict[str, object]:
+async def _floor(event_loop: str, seconds: float) -> float:
+    """CPU (% of one core) of :data:`FLOOR_PROGRAM` over ``seconds``."""
+    proc = await asyncio.create_subprocess_exec(
+        *(sys.executable, "-c", FLOOR_PROGRAM, event_loop, str(round(TS * 1e9)), str(seconds)),
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+    )
+    out, _ = await asyncio.wait_for(proc.communicate(), seconds + 30.0)
+    if proc.returncode != 0:
+        raise RuntimeError(f"floor program exited with {proc.returncode}")
+    return float(out)
+
+
+async def measure(
+    duration: float, cloud_delay_s: float, event_loop: str, windows: int = 3, floor_s: float = 10.0
+) -> dict[str, object]:
     """Run the daemon for ``duration`` s once READY; the figures (keys: module docstring)."""
     loop = asyncio.get_running_loop()
     load = os.getloadavg()[0]
@@ -155,14 +208,21 @@ async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dic
                 stderr=subprocess.PIPE,
             )
             await _wait_ready(notify, daemon)
-            cpu0, wall0 = _cpu_seconds(daemon.pid), time.monotonic()
-            await asyncio.sleep(duration)  # the measured window, not a synchronisation
-            cpu1, wall1 = _cpu_seconds(daemon.pid), time.monotonic()
+            window_cpu: list[float] = []
+            wall0 = time.monotonic()
+            for _ in range(windows):
+                cpu_a, wall_a = _cpu_seconds(daemon.pid), time.monotonic()
+                await asyncio.sleep(duration / windows)  # a measured window, not a synchronisation
+                cpu_b, wall_b = _cpu_seconds(daemon.pid), time.monotonic()
+                window_cpu.append(100.0 * (cpu_b - cpu_a) / (wall_b - wall_a))
+            wall1 = time.monotonic()
             memory = _memory_kib(daemon.pid)
             daemon.send_signal(signal.SIGTERM)
             _, err = await asyncio.wait_for(daemon.communicate(), 30.0)
             if daemon.returncode != 0:
                 raise RuntimeError(f"daemon exited with {daemon.returncode}: {err.decode()}")
+            loop_name = "uvloop" if resolve(event_loop) == "uvloop" else "asyncio"
+            floor = await _floor(loop_name, floor_s) if floor_s > 0 else None
         finally:
             for proc in (daemon, drive):
                 if proc is not None and proc.returncode is None:
@@ -173,7 +233,7 @@ async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dic
     (line,) = [ln for ln in err.decode().splitlines() if " stats {" in ln]
     stats = json.loads(line[line.index("{") :])
     jitter, rtt, measured = stats["jitter"], stats["serial_rtt"], stats["measurements"]
-    cpu_percent = 100.0 * (cpu1 - cpu0) / (wall1 - wall0)
+    cpu_percent = statistics.median(window_cpu)
     result: dict[str, object] = {
         "duration_s": round(wall1 - wall0, 3),
         "period_s": stats["period_s"],
@@ -183,6 +243,9 @@ async def measure(duration: float, cloud_delay_s: float, event_loop: str) -> dic
         "pss_kib": memory["Pss"],
         "uss_kib": memory["USS"],
         "cpu_percent": round(cpu_percent, 2),
+        "cpu_windows": [round(c, 2) for c in window_cpu],
+        "floor_cpu_percent": None if floor is None else round(floor, 2),
+        "cpu_over_floor": None if floor is None else round(cpu_percent / floor, 2),
         "jitter_p50_us": jitter["p50_us"],
         "jitter_p99_us": jitter["p99_us"],
         "jitter_max_us": jitter["max_us"],
@@ -216,6 +279,14 @@ def _report(r: dict[str, object]) -> str:
         return f"{us / 1000:.2f} ms"
 
     rss, hwm, pss, uss = r["rss_kib"], r["hwm_kib"], r["pss_kib"], r["uss_kib"]
+    windows = r["cpu_windows"]
+    assert isinstance(windows, list)
+    floor = (
+        "not measured"
+        if r["floor_cpu_percent"] is None
+        else f"{r['floor_cpu_percent']} % (two empty wake-ups a tick on this machine now); "
+        f"daemon / floor {r['cpu_over_floor']}"
+    )
     assert isinstance(rss, int) and isinstance(hwm, int)
     assert isinstance(pss, int) and isinstance(uss, int)
     return "\n".join(
@@ -225,7 +296,9 @@ def _report(r: dict[str, object]) -> str:
             f"  RSS          {rss / 1024:.1f} MiB (peak {hwm / 1024:.1f} MiB)"
             f"    target <= 25 MiB: {verdict('rss')}",
             f"               PSS {pss / 1024:.1f} MiB, USS {uss / 1024:.1f} MiB",
-            f"  CPU          {r['cpu_percent']} % of one core    target <= 3 %: {verdict('cpu')}",
+            f"  CPU          {r['cpu_percent']} % of one core (median of windows "
+            f"{', '.join(map(str, windows))})    target <= 3 %: {verdict('cpu')}",
+            f"  floor        {floor}",
             f"  tick jitter  p50 {ms(r['jitter_p50_us'])}, p99 {ms(r['jitter_p99_us'])}, "
             f"max {ms(r['jitter_max_us'])}    target p99 <= 1 ms: {verdict('jitter')}",
             f"  serial rtt   p50 {ms(r['serial_rtt_p50_us'])}, p99 {ms(r['serial_rtt_p99_us'])}",
@@ -239,7 +312,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(
         description="Footprint of the edge daemon: RSS, CPU share at 50 Hz, tick jitter."
     )
-    parser.add_argument("--duration", type=float, default=30.0, help="measured window (s)")
+    parser.add_argument("--duration", type=float, default=30.0, help="measured run (s)")
+    parser.add_argument(
+        "--windows", type=int, default=3, help="CPU windows the run is cut into (median printed)"
+    )
+    parser.add_argument(
+        "--floor-s",
+        type=float,
+        default=10.0,
+        help="seconds of the floor baseline (two empty wake-ups a tick); 0 skips it",
+    )
     parser.add_argument(
         "--cloud-delay-ms", type=float, default=20.0, help="delay of each cloud answer"
     )
@@ -248,7 +330,13 @@ def main() -> int:
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args()
-    result = asyncio.run(measure(args.duration, args.cloud_delay_ms / 1000, args.event_loop))
+    if args.windows < 1 or args.duration <= 0 or args.floor_s < 0:
+        parser.error("need --windows >= 1, --duration > 0 and --floor-s >= 0")
+    result = asyncio.run(
+        measure(
+            args.duration, args.cloud_delay_ms / 1000, args.event_loop, args.windows, args.floor_s
+        )
+    )
     print(json.dumps(result) if args.json else _report(result))
     return 0
 

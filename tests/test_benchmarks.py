@@ -53,8 +53,12 @@ def test_telemetry_cost_runs() -> None:
 
 
 def test_edge_footprint_runs() -> None:
-    result = run_json("edge_footprint.py", "--duration", "2", "--event-loop", "asyncio")
+    result = run_json(
+        "edge_footprint.py", "--duration", "2", "--event-loop", "asyncio", "--floor-s", "1"
+    )
     assert result["loop"] == "asyncio"
+    assert len(result["cpu_windows"]) == 3  # type: ignore[arg-type]
+    assert float(result["floor_cpu_percent"]) > 0  # type: ignore[arg-type]
     assert float(result["rss_kib"]) > 0  # type: ignore[arg-type]
     assert float(result["ticks"]) > 0  # type: ignore[arg-type]
 
