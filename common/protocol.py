@@ -27,7 +27,9 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 MAGIC = b"DP"
-VERSION = 1
+#: Bumped with every layout change, so that an older peer is dropped as BAD_VERSION
+#: rather than misread (2: CONTROL carries the reference; see ``docs/protocol.md``).
+VERSION = 2
 #: No datagram is larger than this (keeps clear of IPv6's 1280-byte minimum MTU).
 MAX_DATAGRAM = 1200
 TAG_LEN = 16

@@ -65,6 +65,7 @@ KEY_ID = 7
 # --- the specification, as docs/protocol.md states it ---------------------------------
 
 HEADER = struct.Struct("!2sBBBBIQH")
+VERSION = 2
 PAYLOAD_LEN: dict[type, int] = {
     Hello: 42,
     BindReply: 36,
@@ -93,7 +94,7 @@ def payload_len(msg: Message) -> int:
 
 def sign(msg_type: int, direction: int, payload: bytes, *, counter: int = 1) -> bytes:
     """Build and authenticate a datagram by hand (key KEY, id KEY_ID), bypassing the encoder."""
-    header = HEADER.pack(b"DP", 1, msg_type, direction, 0, KEY_ID, counter, len(payload))
+    header = HEADER.pack(b"DP", VERSION, msg_type, direction, 0, KEY_ID, counter, len(payload))
     return header + payload + hmac.new(KEY, header + payload, "sha256").digest()[:16]
 
 
@@ -455,7 +456,9 @@ def test_oversized_is_dropped_before_anything_else() -> None:
     ("offset", "value", "reason"),
     [
         (0, 0x58, DropReason.BAD_MAGIC),
-        (2, 2, DropReason.BAD_VERSION),
+        (2, VERSION - 1, DropReason.BAD_VERSION),
+        (2, VERSION + 1, DropReason.BAD_VERSION),
+        (2, 0, DropReason.BAD_VERSION),
         (3, 0, DropReason.BAD_TYPE),
         (3, 8, DropReason.BAD_TYPE),
         (4, 2, DropReason.BAD_DIRECTION),
@@ -532,7 +535,7 @@ CRAFTED: dict[str, tuple[MsgType, bytes, DropReason]] = {
     "control-inf": (MsgType.CONTROL, control_payload((INF,)), OOR),
     "control-minus-inf": (MsgType.CONTROL, control_payload((1.0, -INF, 2.0)), OOR),
     "control-horizon-0": (MsgType.CONTROL, control_payload((1.0,), n=0), OOR),
-    "control-horizon-142": (MsgType.CONTROL, control_payload((1.0,), n=MAX_HORIZON + 1), OOR),
+    "control-horizon-above-max": (MsgType.CONTROL, control_payload((1.0,), n=MAX_HORIZON + 1), OOR),
     "control-horizon-65535": (MsgType.CONTROL, control_payload((1.0,), n=0xFFFF), OOR),
     "control-horizon-not-length": (MsgType.CONTROL, control_payload((1.0, 2.0), n=1), BAD_LENGTH),
     "control-mode": (MsgType.CONTROL, control_payload((1.0,), mode=4), OOR),
@@ -546,7 +549,7 @@ CRAFTED: dict[str, tuple[MsgType, bytes, DropReason]] = {
     "sample-answered-k-above-k": (MsgType.SAMPLE, sample_payload(k=5, answered=6), OOR),
     "sample-answered-k-i64-max": (MsgType.SAMPLE, sample_payload(k=0, answered=I64_MAX), OOR),
     "bind-horizon-0": (MsgType.BIND_REPLY, bind_payload(horizon=0), OOR),
-    "bind-horizon-142": (MsgType.BIND_REPLY, bind_payload(horizon=MAX_HORIZON + 1), OOR),
+    "bind-horizon-above-max": (MsgType.BIND_REPLY, bind_payload(horizon=MAX_HORIZON + 1), OOR),
     "bind-period-0": (MsgType.BIND_REPLY, bind_payload(period=0), OOR),
     "bind-lambda-nan": (MsgType.BIND_REPLY, bind_payload(lam=NAN), OOR),
     "bind-lambda-negative": (MsgType.BIND_REPLY, bind_payload(lam=-1.0), OOR),
@@ -691,7 +694,7 @@ def test_fuzz_random_bytes(datagram: bytes) -> None:
     st.builds(
         HEADER.pack,
         st.sampled_from([b"DP", b"DQ"]),
-        st.sampled_from([1, 1, 1, 0, 2]),
+        st.sampled_from([VERSION, VERSION, VERSION, 0, VERSION - 1, VERSION + 1]),
         u8,
         u8,
         u8,

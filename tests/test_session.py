@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hmac
+import struct
 from collections import deque
 from collections.abc import Sequence
 from typing import TypeVar
@@ -17,6 +19,7 @@ from common.bind import (
     RebindRequired,
     SampleReceived,
 )
+from common.bind import Dropped as CloudDropped
 from common.bind import Event as CloudEvent
 from common.defaults import HELLO_INTERVAL_S, HELLO_RETRY_MAX_S, HELLO_RETRY_S
 from common.protocol import (
@@ -26,6 +29,7 @@ from common.protocol import (
     Goodbye,
     Hello,
     Mode,
+    MsgType,
     NetTuple,
     Packet,
     RejectReason,
@@ -330,6 +334,66 @@ def test_control_answering_no_sample_of_ours_is_stale() -> None:
     assert wrong_k is not None and wrong_t is not None
     for datagram, _ in (wrong_k, wrong_t):
         assert link.edge.receive(datagram, CLOUD, 0.03) == [Dropped(DropReason.STALE)]
+
+
+# --- a peer still speaking version 1 ---------------------------------------------------
+
+# Version 1 as its codec sealed it (header and tag as now; CONTROL's head had no reference).
+V1_HEADER = struct.Struct("!2sBBBBIQH")
+V1_HELLO = struct.Struct("!I18sI16s")
+V1_SAMPLE = struct.Struct("!QQddiiIiiBBq")
+V1_CONTROL_HEAD = struct.Struct("!QQQQBBH")
+
+
+def seal_v1(msg_type: MsgType, direction: Direction, payload: bytes, counter: int) -> bytes:
+    """A datagram of a version 1 peer holding the right key: authentic, only older."""
+    header = V1_HEADER.pack(b"DP", 1, msg_type, direction, 0, KEY_ID, counter, len(payload))
+    return header + payload + hmac.new(KEY, header + payload, "sha256").digest()[:16]
+
+
+def v1_sample(k: int, now: float, counter: int) -> bytes:
+    s = make_sample(k, now)
+    payload = V1_SAMPLE.pack(s.k, s.t_send_ns, s.u, s.y, -1, -1, 0, 0, -1, s.mode, s.source, -1)
+    return seal_v1(MsgType.SAMPLE, Direction.UP, payload, counter)
+
+
+def test_a_version_1_cloud_is_a_counted_bad_version_drop_at_the_edge() -> None:
+    link = bound_link()
+    current = downlink_control(link)  # the edge's sample 1 and today's answer to it
+    sample = make_sample(1, 0.02)
+    # An old cloud's answer to the same sample: echoes right, a fresh counter, tag valid.
+    head = V1_CONTROL_HEAD.pack(sample.k, sample.t_send_ns, 1, 2, Mode.PID, 0, 10)
+    old = seal_v1(MsgType.CONTROL, Direction.DOWN, head + struct.pack("!10d", *(0.5,) * 10), 2**63)
+    assert link.edge.receive(old, CLOUD, 0.03) == [Dropped(DropReason.BAD_VERSION)]
+    assert link.edge.drops[DropReason.BAD_VERSION] == 1
+    assert sum(link.edge.drops.values()) == 1
+    # Nothing moved: today's answer is still taken.
+    [event] = link.edge.receive(current, CLOUD, 0.03)
+    assert isinstance(event, ControlReceived) and event.control.k == 1
+
+
+def test_a_version_1_edge_is_a_counted_bad_version_drop_at_the_cloud() -> None:
+    link = bound_link()
+    cloud, bound = link.cloud, link.nat.mapped
+    elsewhere = NetTuple("203.0.113.99", 40000)
+    software = b"dpccs 0.1.0".ljust(16, b"\x00")
+    hello = V1_HELLO.pack(NODE, INTERNAL.pack(), 20_000, software)
+    top = (EDGE_EPOCH + 1) << 32  # above every counter the bound edge has sent
+    old = [
+        (seal_v1(MsgType.HELLO, Direction.UP, hello, top + 1), elsewhere),  # an old edge's bind
+        (v1_sample(1, 0.02, top + 2), bound),  # a downgraded edge on the bound tuple
+        (v1_sample(2, 0.04, top + 3), elsewhere),  # ... after a NAT rebinding
+    ]
+    for datagram, source in old:
+        assert cloud.receive(datagram, source, 0.05) == [
+            CloudDropped(DropReason.BAD_VERSION, source, KEY_ID)
+        ]
+    assert cloud.drops[DropReason.BAD_VERSION] == 3
+    assert sum(cloud.drops.values()) == 3
+    # The bind stayed where it was and today's edge is still served.
+    assert cloud.table.node_at(bound) == NODE and cloud.table.node_at(elsewhere) is None
+    link.tick(3, 0.06)
+    assert [c.control.k for c in of(link.edge_events, ControlReceived)] == [3]
 
 
 # --- restarts and goodbyes -------------------------------------------------------------
