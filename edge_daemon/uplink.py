@@ -18,7 +18,11 @@ few milliseconds (NTP slews at most 500 ppm: under 10 µs). A realtime clock
 step between arrival and read would make the age meaningless, so the arrival is
 kept within ``[since_ns, now_ns]``: the caller's promise that nothing read now
 arrived before ``since_ns`` (its previous read). A datagram without a stamp
-(counted in ``unstamped``) is taken as arrived at ``now_ns``.
+(counted in ``unstamped``) is taken as arrived at ``now_ns``. The kernel turns
+its receive stamps on in deferred work after the first socket on the machine
+asks for them: a datagram received in that moment is stamped when it is read,
+which looks the same as one that has just arrived (only the first ones after
+start, if any).
 
 The socket is connected, so the kernel drops datagrams from anyone but the
 cloud (whatever is read is the cloud's) and reports ICMP errors (the cloud

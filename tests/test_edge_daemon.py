@@ -316,7 +316,9 @@ def assert_delays_are_arrival_times(r: Rig) -> None:
     sent_at = {s.k: s.t_send_ns for s in r.samples}
     checked = 0
     for s in r.samples:
-        if s.delay_us < 0 or s.answered_k not in r.answer_sent:
+        # The first half second is left out: the kernel turns its receive stamps on in
+        # deferred work after the daemon's socket asks (edge_daemon.uplink).
+        if s.delay_us < 0 or s.answered_k not in r.answer_sent or s.answered_k < 25:
             continue
         before, after = r.answer_sent[s.answered_k]
         t_send = sent_at[s.answered_k]

@@ -13,6 +13,7 @@ from common.protocol import NetTuple
 from edge_daemon.uplink import RECEIVE_BATCH, RECEIVE_BYTES, Uplink, UplinkError
 
 LOCAL = NetTuple("127.0.0.1", 0)
+WAIT = 5.0  # upper bound of a wait for an event; never reached when things work
 
 
 @pytest.fixture
@@ -33,9 +34,29 @@ def _receive(uplink: Uplink, since_ns: int = 0) -> list[tuple[bytes, int]]:
     return [(d.data, d.arrival_ns) for d in datagrams]
 
 
+def _await_stamping(uplink: Uplink, cloud: socket.socket) -> None:
+    """Wait until the kernel stamps on receipt (see :mod:`edge_daemon.uplink`).
+
+    The kernel turns its receive stamps on in deferred work after the first socket
+    asks for them; until then a datagram is stamped when it is read. A probe that
+    waits 10 ms before its read shows which one is in force.
+    """
+    address = (uplink.local.host, uplink.local.port)
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        cloud.sendto(b"probe", address)
+        time.sleep(0.01)  # the probe's age: what tells a receipt stamp from a read stamp
+        read_at = time.monotonic_ns()
+        if any(read_at - arrival >= 5_000_000 for _, arrival in _receive(uplink)):
+            return
+    raise AssertionError(f"the kernel did not stamp on receipt within {WAIT} s")
+
+
 def test_a_datagram_read_later_keeps_its_arrival_time(cloud: socket.socket) -> None:
     uplink = _uplink(cloud)
     assert uplink.stamped  # Linux >= 5.1 stamps with SO_TIMESTAMPNS_NEW
+    _await_stamping(uplink, cloud)
+    received = uplink.counters.received
     address = (uplink.local.host, uplink.local.port)
     before = time.monotonic_ns()
     cloud.sendto(b"first", address)  # on loopback, queued at the edge before sendto returns
@@ -51,7 +72,7 @@ def test_a_datagram_read_later_keeps_its_arrival_time(cloud: socket.socket) -> N
     assert before - 1_000_000 <= t1 <= after + 1_000_000
     assert read_at - t1 >= 40_000_000
     assert t1 < t2 <= read_at
-    assert uplink.counters.received == 2 and uplink.counters.unstamped == 0
+    assert uplink.counters.received == received + 2 and uplink.counters.unstamped == 0
     assert _receive(uplink) == []  # drained: nothing is read twice
     uplink.close()
 
