@@ -48,6 +48,9 @@ The figures are printed as measured, target met or not.
     Round trip of the drive frames (request written to REPORT parsed).
 ``reused``, ``held``
     Ticks that reused an earlier ``y`` or held, for want of a timely REPORT.
+``controls_accepted``
+    Control sequences the daemon took from the fake cloud (a run with none
+    fails: it would measure a loop without its cloud half).
 ``targets``, ``met``
     ``{"rss_kib": 25600, "cpu_percent": 3.0, "jitter_p99_us": 1000}`` and
     whether each figure is within its target.
@@ -233,6 +236,11 @@ async def measure(
     (line,) = [ln for ln in err.decode().splitlines() if " stats {" in ln]
     stats = json.loads(line[line.index("{") :])
     jitter, rtt, measured = stats["jitter"], stats["serial_rtt"], stats["measurements"]
+    accepted = stats["edge"]["controls_accepted"]
+    if not accepted:
+        # A daemon that never bound (e.g. a cloud of another protocol version) skips the
+        # cloud's half of every tick: its figures would be of another loop.
+        raise RuntimeError("the daemon accepted no CONTROL from the fake cloud: not measured")
     cpu_percent = statistics.median(window_cpu)
     result: dict[str, object] = {
         "duration_s": round(wall1 - wall0, 3),
@@ -255,6 +263,7 @@ async def measure(
         "serial_rtt_p99_us": rtt["p99_us"],
         "reused": measured["reused"],
         "held": measured["held"],
+        "controls_accepted": accepted,
         "targets": TARGETS,
         "met": {
             "rss": memory["VmRSS"] <= TARGETS["rss_kib"],
