@@ -217,7 +217,6 @@ class EdgeDaemon:
         self._timer: PeriodicTimer | None = None
         self._stop: asyncio.Future[str] | None = None
         self._stop_at: float | None = None
-        self._open_tick: Tick | None = None
         self._answered = False  # the open tick's request has its REPORT
         self._last_core_ns = 0  # the newest time given to the core: its clock never goes back
         self._started_at = 0.0
@@ -338,7 +337,6 @@ class EdgeDaemon:
         if self._timer is not None:
             self._timer.close()
             self._timer = None
-        self._open_tick = None
         link = self._link
         if link is not None:
             # The configured safe angle at once, then SAFE: the drive holds its safe
@@ -354,12 +352,7 @@ class EdgeDaemon:
         self._notifier.stopping(f"stopping ({reason}): safe angle commanded, goodbye sent")
         if link is not None and self._safe_seq is not None:
             # Nothing else is left to do: the loop may wait here for the drive's answer.
-            deadline = time.monotonic() + SAFE_CONFIRM_S
-            while not self._safe_confirmed and self._link_connected():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                link.wait(remaining)
+            link.wait_for(lambda: self._safe_confirmed, time.monotonic() + SAFE_CONFIRM_S)
         if self._safe_confirmed:
             _log.info("drive confirmed the safe angle")
         else:
@@ -400,25 +393,19 @@ class EdgeDaemon:
             else:
                 link.wait(0)  # what came since the last tick: the COMMAND's REPORT, late answers
             self._poll_session(time.monotonic_ns())
-            self._open_tick, self._answered = tick, False
+            self._answered = False
             if self._send_frame(self._sampler.request(tick.k)):
                 # The loop has nothing else to do meanwhile: the tick waits for the answer.
-                deadline = now + self._config.serial.timeout_s
-                while not self._answered and self._link_connected():
-                    remaining = deadline - time.monotonic()
-                    if remaining <= 0:
-                        break
-                    link.wait(remaining)
-            self._finish()
+                link.wait_for(lambda: self._answered, now + self._config.serial.timeout_s)
+            self._finish(tick)
             self._status(now)
         except Exception:
             self._internal_error("tick")
 
-    def _finish(self) -> None:
-        """Close the open tick: decide u(k) on its measurement and send it out."""
-        tick, self._open_tick = self._open_tick, None
+    def _finish(self, tick: Tick) -> None:
+        """Close the tick: decide u(k) on its measurement and send it out."""
         core = self._core
-        assert tick is not None and core is not None
+        assert core is not None
         reading = self._sampler.close()
         self._receive_uplink()
         if reading.kind is ReadingKind.HOLD:

@@ -2,7 +2,7 @@
 
 pyserial opens and configures the port (termios, exclusive lock); the data path
 is ``os.read``/``os.write`` on its non-blocking file descriptor, and waiting is
-``poll(2)`` on it, done by the tick itself (:meth:`DriveLink.wait`): the tick
+``poll(2)`` on it, done by the tick itself (:meth:`DriveLink.wait_for`): the tick
 asks the drive, waits at most ``serial.timeout_s`` for the answer and commands
 on it, all in one callback of the event loop. The port is not watched by the
 loop between ticks, since nothing waits for what arrives then (the COMMAND's
@@ -251,6 +251,18 @@ class DriveLink:
             self._frames_not_sent += 1
             return False
         return self._write(data)
+
+    def wait_for(self, done: Callable[[], bool], deadline: float) -> None:
+        """Read the port until ``done()`` holds, the port closes or ``deadline`` passes.
+
+        ``deadline`` is on this link's clock; ``done`` is checked after every read
+        (the frames reach ``on_frame`` first).
+        """
+        while not done() and self._port is not None:
+            remaining = deadline - self._clock()
+            if remaining <= 0:
+                return
+            self.wait(remaining)
 
     def wait(self, timeout_s: float) -> None:
         """Wait at most ``timeout_s`` for the port, then read and parse what it has.

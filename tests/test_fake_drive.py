@@ -405,14 +405,15 @@ def _link_scenario(drive: FakeDrive) -> None:
     def ask(frame: Frame) -> Report:
         """Send ``frame`` and wait (as the daemon's tick does) for the REPORT echoing it."""
         assert link.send(frame)
-        deadline = time.monotonic() + WAIT
-        while time.monotonic() < deadline:
-            link.wait(deadline - time.monotonic())
-            for report in frames:
-                if isinstance(report, Report) and report.seq == frame.seq:
-                    frames.clear()
-                    return report
-        raise AssertionError(f"no REPORT echoing {frame.seq} within {WAIT} s")
+
+        def echoed() -> list[Report]:
+            return [f for f in frames if isinstance(f, Report) and f.seq == frame.seq]
+
+        link.wait_for(lambda: bool(echoed()), time.monotonic() + WAIT)
+        answers = echoed()
+        assert answers, f"no REPORT echoing {frame.seq} within {WAIT} s"
+        frames.clear()
+        return answers[0]
 
     def wait_change() -> LinkChange:
         deadline = time.monotonic() + WAIT
