@@ -365,7 +365,9 @@ class DriveLink:
             self._frames_sent += 1
         self._bytes_sent += written
         self._unsent = data[written:]
-        if self._port is not None:
+        # A whole new frame leaves the watch as it was (send() writes one only when
+        # nothing was pending); a part written, or a remainder flushed, changes it.
+        if self._unsent or not new_frame:
             # Finish the frame when the kernel has room (wait() watches for it): half a
             # frame on the line would be a torn frame for the drive.
             self._poller.modify(self._fd, _READABLE | (select.POLLOUT if self._unsent else 0))
