@@ -569,9 +569,10 @@ class SwitchingController:
     def _dither(self, k: int, amplitude: float) -> FloatArray:
         """``(N, m)`` PRBS for ticks ``k+1 .. k+N``."""
         n, seed = self._p.n_block_rows, self._p.dither_seed
-        return amplitude * np.array(
+        signs: FloatArray = np.array(
             [[prbs(k + 1 + i, seed, c) for c in range(self._m)] for i in range(n)]
         )
+        return amplitude * signs
 
     def _answer(
         self,
