@@ -36,7 +36,7 @@ $(STAMP): $(LOCK) pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m cloud_pool.demo
+	$(PY) -m lab.demo
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -63,7 +63,7 @@ from scipy.linalg import lapack
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cloud_pool.ddpc import BatchedDdpc, DdpcController
-from cloud_pool.lti import closed_loop_data, random_stable_lti
+from lab.lti import closed_loop_data, random_stable_lti
 
 SIZES = ((10, 100), (20, 200), (30, 400), (50, 500))
 PLANTS = (1, 10, 100, 1000)

@@ -76,7 +76,7 @@ from pathlib import Path
 from common.pid import Pid, PidParams
 from common.protocol import Mode
 from edge_daemon.eventloop import EVENT_LOOPS, resolve
-from edge_daemon.fake_cloud import FakeCloud, PidAnswer
+from lab.fake_cloud import FakeCloud, PidAnswer
 
 REPO = Path(__file__).resolve().parents[1]
 #: The floor: the daemon's two wake-ups a tick with nothing in them (argv: loop, Ts ns, seconds).
@@ -188,7 +188,7 @@ async def measure(
         notify.setblocking(False)
         link = tmp / "tty"
         drive = await asyncio.create_subprocess_exec(
-            *(sys.executable, "-m", "edge_daemon.fake_drive", "--link", str(link)),
+            *(sys.executable, "-m", "lab.fake_drive", "--link", str(link)),
             cwd=REPO,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,

@@ -2,7 +2,7 @@
 
 For each node count ``n`` in ``--nodes`` (ascending) the script starts a real pool
 (``dpccs-cloud serve``, its own UDP socket and worker processes) and a load
-generator process running ``n`` fake edge nodes (:class:`cloud_pool.fake_edge.FakeEdgeFleet`:
+generator process running ``n`` fake edge nodes (:class:`lab.fake_edge.FakeEdgeFleet`:
 real protocol, one UDP socket per node, a ball-beam simulated per node), lets every
 node bootstrap and switch to DDPC (``--warmup``), then measures for ``--measure``
 seconds. A count *passes* when, over the measurement window:
@@ -88,10 +88,10 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cloud_pool import ctl
-from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec, quantile
 from common.config import load_cloud_config
-from common.plant import BallBeamParams
 from common.protocol import Mode, NetTuple, Source
+from lab.fake_edge import FakeEdgeFleet, FakeNodeSpec, quantile
+from lab.plant import BallBeamParams
 
 BIN = Path(sys.executable).parent
 PERIOD_S = 0.02

@@ -2,7 +2,7 @@
 
 The lab's ball-beam becomes the simulator behind the fake drive, the Internet
 becomes ``dpccs-wan``; everything else is the real system (pool, edge daemons,
-UDP, ptys), run by :func:`cloud_pool.demo.run_plan`. Each *batch* is one pool
+UDP, ptys), run by :func:`lab.scenario.run_plan`. Each *batch* is one pool
 with one node per condition under one delay profile:
 
 =================  ===============================================================
@@ -47,7 +47,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from cloud_pool.demo import (
+from common import defaults
+from common.compensator import CompensatorPolicy
+from lab.harness import Interrupted, RunError
+from lab.scenario import (
     COLUMNS_J,
     DDPC_DITHER_RAD,
     DITHER_RAD,
@@ -57,8 +60,6 @@ from cloud_pool.demo import (
     HORIZON_N,
     LAMBDA,
     U_LIMIT_RAD,
-    DemoError,
-    Interrupted,
     NodePlan,
     NodeSummary,
     RunPlan,
@@ -66,9 +67,7 @@ from cloud_pool.demo import (
     read_back,
     run_plan,
 )
-from common import defaults
-from common.compensator import CompensatorPolicy
-from common.wan import PAPER_LOSS_RANGE, PAPER_TABLE, PROFILES
+from lab.wan.profiles import PAPER_LOSS_RANGE, PAPER_TABLE, PROFILES
 from telemetry.analyze import Recording
 from telemetry.metrics import delay_stats
 
@@ -303,7 +302,7 @@ def run_batch(batch: Batch, into: Collected) -> None:
         _, rec, summaries = read_back(batch.plan, result)
     except Interrupted:
         raise  # Ctrl-C: the whole experiment stops, not just this batch
-    except DemoError as err:
+    except RunError as err:
         into.failures.append(f"{batch.name}: {err}")
         print(f"batch {batch.name}: FAILED: {err}", flush=True)
         return

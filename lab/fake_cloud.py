@@ -1,4 +1,4 @@
-"""``python -m edge_daemon.fake_cloud``: a stand-in cloud for bring-up and tests (stdlib only).
+"""``python -m lab.fake_cloud``: a stand-in cloud for bring-up and tests (stdlib only).
 
 It speaks the real protocol on one UDP socket through
 :class:`common.bind.CloudEndpoint`: it binds every edge that authenticates,
@@ -205,7 +205,7 @@ async def _serve(host: str, port: int, cloud: FakeCloud) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Serve the node of an edge configuration with a PID in the cloud, until SIGINT/SIGTERM."""
     parser = argparse.ArgumentParser(
-        prog="python -m edge_daemon.fake_cloud",
+        prog="python -m lab.fake_cloud",
         description="Stand-in cloud for one edge: binds it and answers every sample with a "
         "PID output (the edge's fallback gains) held over the horizon, after --delay-ms. "
         "Node id, key and UDP port come from the edge's own configuration file.",

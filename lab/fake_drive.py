@@ -4,7 +4,7 @@ It opens a pty, puts it in raw mode, prints the path a client should open (one
 line on stdout, flushed), and then behaves like the drive firmware of
 ``docs/drive-protocol.md``: it answers every COMMAND, PING and SAFE with a
 REPORT, holds the commanded gear angle, and advances the nonlinear ball-beam of
-:mod:`common.plant` in real time, locked to the monotonic clock.
+:mod:`lab.plant` in real time, locked to the monotonic clock.
 
 A pty cannot be re-created at the same ``/dev/pts/N`` path, so to emulate an
 unplugged cable the drive points a stable symlink (``--link``) at its pty,
@@ -47,7 +47,6 @@ from pathlib import Path
 from types import FrameType as _StackFrame
 from typing import TextIO
 
-from common.plant import BallBeam, EndStop, load_plant
 from edge_daemon.drive_protocol import (
     HEADER_LEN,
     POSITION_LIMIT_UM,
@@ -59,6 +58,7 @@ from edge_daemon.drive_protocol import (
     Status,
     encode,
 )
+from lab.plant import BallBeam, EndStop, load_plant
 
 #: Bits per byte on an 8N1 line: start, 8 data, stop.
 _BITS_PER_BYTE = 10

@@ -2,7 +2,7 @@
 
 Each fake node is what an edge daemon is, minus the serial port: an
 :class:`edge_daemon.core.EdgeCore` (session, compensator, fallback PID, exactly the
-daemon's logic) driving a :class:`common.plant.BallBeam` simulated in-process, on
+daemon's logic) driving a :class:`lab.plant.BallBeam` simulated in-process, on
 its own UDP socket (a distinct source port is a distinct tuple, as distinct
 plants behind NATs are). Hundreds run in one asyncio process:
 
@@ -42,12 +42,12 @@ from typing import Any, cast
 from common.compensator import ActuatorLimits, Compensator
 from common.config import CloudConfig, ConfigError, NodeConfig, load_cloud_config
 from common.pid import Pid, PidParams
-from common.plant import BallBeam, BallBeamParams
 from common.protocol import Mode, NetTuple, Source
 from common.session import Bound, EdgeSession
 from edge_daemon.core import EdgeCore
 from edge_daemon.ticker import TickSchedule
 from edge_daemon.timer import PeriodicTimer
+from lab.plant import BallBeam, BallBeamParams
 
 #: Scheduler resolution: nodes are ticked within this much of their deadline.
 SCHEDULER_NS = 1_000_000

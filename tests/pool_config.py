@@ -16,11 +16,11 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from cloud_pool import ctl
-from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec
 from cloud_pool.ipc import NodeParams
 from common.config import CloudConfig, load_cloud_config
-from common.plant import BallBeamParams
 from common.protocol import Mode, NetTuple, Source
+from lab.fake_edge import FakeEdgeFleet, FakeNodeSpec
+from lab.plant import BallBeamParams
 
 #: Node parameters for the sans-I/O worker tests (test_ipc, test_fleet); vary with
 #: dataclasses.replace.

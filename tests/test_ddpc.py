@@ -12,8 +12,8 @@ from cloud_pool.ddpc import (
     control_law,
     reference_predictor,
 )
-from cloud_pool.lti import DiscreteLti, closed_loop_data, random_stable_lti
 from common.defaults import DDPC_RIDGE
+from lab.lti import DiscreteLti, closed_loop_data, random_stable_lti
 
 
 def open_loop_window(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cloud_pool.ddpc import BatchedDdpc, DdpcController
-from cloud_pool.lti import closed_loop_data, random_stable_lti
+from lab.lti import closed_loop_data, random_stable_lti
 
 
 def plant_data(n_plants: int, m: int, p: int, n_samples: int, seed: int) -> list[np.ndarray]:

@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from cloud_pool.demo import build_parser
+from lab.demo import build_parser
 
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
@@ -61,7 +61,7 @@ def group_members(groups: set[int]) -> list[int]:
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, str]]:
     out = tmp_path_factory.mktemp("demo")
-    argv = [sys.executable, "-m", "cloud_pool.demo", "demo", "--nodes", "2", "--duration", "25"]
+    argv = [sys.executable, "-m", "lab.demo", "demo", "--nodes", "2", "--duration", "25"]
     argv += ["--profile", "paper-beijing-17h", "--out", str(out)]
     done = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=150)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -109,7 +109,7 @@ def test_demo_writes_plots_and_a_recording_dpccs_analyze_reads(demo_run: tuple[P
 
 @pytest.mark.parametrize("victim", ["edge-1", "pool"])
 def test_a_killed_child_fails_the_demo_and_nothing_is_left(tmp_path: Path, victim: str) -> None:
-    argv = [sys.executable, "-m", "cloud_pool.demo", "demo", "--nodes", "1", "--duration", "60"]
+    argv = [sys.executable, "-m", "lab.demo", "demo", "--nodes", "1", "--duration", "60"]
     argv += ["--out", str(tmp_path)]
     demo = subprocess.Popen(
         argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True

@@ -2,7 +2,7 @@
 
 Every scenario runs ``python -m edge_daemon.cli`` as a subprocess against
 ``dpccs-fake-drive`` (a subprocess behind a pseudo-terminal, which logs every
-COMMAND and SAFE it applies) and a :class:`~edge_daemon.fake_cloud.FakeCloud`
+COMMAND and SAFE it applies) and a :class:`~lab.fake_cloud.FakeCloud`
 on 127.0.0.1 in the test's own event loop. The cloud answers sample ``k`` with
 a sequence whose element ``i`` is :func:`angle_urad` of tick ``k + 1 + i``,
 after an injected 30 ms, so the angle the drive receives for tick ``n``
@@ -36,8 +36,8 @@ import pytest
 from common.protocol import Mode, Sample, Source
 from edge_daemon.daemon import StartupError, counter_epoch
 from edge_daemon.drive_protocol import SEQ_MODULUS, Ping, Report, Safe, Status
-from edge_daemon.fake_cloud import FakeCloud
 from edge_daemon.sampling import STALE_LIMIT_TICKS, DriveSampler, Histogram, ReadingKind
+from lab.fake_cloud import FakeCloud
 
 REPO = Path(__file__).resolve().parents[1]
 KEY = bytes(range(32))
@@ -147,7 +147,7 @@ class Rig:
 
         link = self.tmp / "tty"
         self.drive = await asyncio.create_subprocess_exec(
-            *(sys.executable, "-m", "edge_daemon.fake_drive", "--link", str(link)),
+            *(sys.executable, "-m", "lab.fake_drive", "--link", str(link)),
             *("--log-commands", str(self.csv), "--seed", "1"),
             cwd=REPO,
             stdin=subprocess.PIPE,

@@ -26,7 +26,6 @@ from typing import Any
 import pytest
 import serial
 
-from common.plant import BallBeam, BallBeamParams
 from edge_daemon.drive import Backoff, DriveLink, LinkChange, LinkState, SerialConfig
 from edge_daemon.drive_protocol import (
     Command,
@@ -39,7 +38,8 @@ from edge_daemon.drive_protocol import (
     Status,
     encode,
 )
-from edge_daemon.fake_drive import AppliedCommand, FakeDriveCore, Faults, main
+from lab.fake_drive import AppliedCommand, FakeDriveCore, Faults, main
+from lab.plant import BallBeam, BallBeamParams
 
 REPO = Path(__file__).resolve().parents[1]
 WAIT = 5.0  # upper bound of any wait for an event; never reached when things work
@@ -87,7 +87,7 @@ def summary(stderr: str) -> dict[str, object]:
 @contextmanager
 def fake_drive(tmp_path: Path, *args: str) -> Iterator[FakeDrive]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "edge_daemon.fake_drive", "--link", str(tmp_path / "tty"), *args],
+        [sys.executable, "-m", "lab.fake_drive", "--link", str(tmp_path / "tty"), *args],
         cwd=REPO,
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,

@@ -13,8 +13,8 @@ from cloud_pool.fleet import POLICY, Answer, Fleet, clean_history
 from cloud_pool.ipc import Configure, Event, EventKind, HistoryRow, NodeParams, SampleRecord
 from cloud_pool.switching import SwitchingController, SwitchingParams
 from common.pid import PidParams
-from common.plant import BallBeam, BallBeamParams
 from common.protocol import Mode
+from lab.plant import BallBeam, BallBeamParams
 
 PARAMS = dataclasses.replace(NODE_PARAMS, columns=40, lam=0.01)
 WINDOW = PARAMS.window  # 59 samples

@@ -10,7 +10,7 @@ import pytest
 
 from common import defaults
 from common.pid import Pid, PidParams
-from common.plant import BallBeam, BallBeamParams
+from lab.plant import BallBeam, BallBeamParams
 
 TS = defaults.SAMPLE_PERIOD_S
 

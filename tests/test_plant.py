@@ -12,7 +12,7 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 
-from common.plant import (
+from lab.plant import (
     BallBeam,
     BallBeamParams,
     EndStop,

@@ -26,9 +26,9 @@ from typing import Any
 import pytest
 from pool_config import BIN, Pool, in_ddpc, poll, serve_pool, write_config
 
-from cloud_pool.fake_edge import FakeEdgeFleet, NodeRecord, quantile
 from common.protocol import Direction, Mode, NetTuple, Source, TagKey, seal
 from common.protocol import Sample as SampleMsg
+from lab.fake_edge import FakeEdgeFleet, NodeRecord, quantile
 
 LIFETIME_S = 3.0
 HORIZON = 20

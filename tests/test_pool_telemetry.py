@@ -45,10 +45,10 @@ import numpy.typing as npt
 import pytest
 from pool_config import Pool, in_ddpc, serve_pool, status_line, write_config
 
-from cloud_pool.fake_edge import FakeEdgeFleet, NodeRecord
 from cloud_pool.front import TelemetryTap
 from common.compensator import delay_unit
 from common.protocol import Control, Mode, Sample, Source
+from lab.fake_edge import FakeEdgeFleet, NodeRecord
 from telemetry import layout
 from telemetry.analyze import Recording
 from telemetry.records import ExchangeRecord, Record

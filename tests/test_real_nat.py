@@ -50,10 +50,10 @@ from netns import (
 )
 from pool_config import poll, pool_status, status_line, write_config
 
-from cloud_pool.fake_edge import FakeEdgeFleet, FakeNodeSpec
 from common.config import CloudConfig, load_cloud_config
-from common.plant import BallBeamParams
 from common.protocol import Mode, NetTuple, Source
+from lab.fake_edge import FakeEdgeFleet, FakeNodeSpec
+from lab.plant import BallBeamParams
 
 pytestmark = pytest.mark.netns
 

@@ -29,8 +29,8 @@ from cloud_pool.switching import (
     prbs,
 )
 from common.pid import Pid, PidParams
-from common.plant import BallBeam, BallBeamParams, LtiPlant, Plant, StateSpace, discretise_zoh
 from common.protocol import Mode
+from lab.plant import BallBeam, BallBeamParams, LtiPlant, Plant, StateSpace, discretise_zoh
 
 TS = 0.02
 LIMIT = BallBeamParams().servo_angle_limit

@@ -31,10 +31,7 @@ from hypothesis import strategies as st
 
 from common.config import ConfigError
 from common.protocol import NetTuple
-from common.wan import (
-    PAPER_LOSS_RANGE,
-    PAPER_TABLE,
-    PROFILES,
+from lab.wan.impairments import (
     Bernoulli,
     DelayHistogram,
     FixedDelay,
@@ -42,17 +39,22 @@ from common.wan import (
     Impairment,
     JitterDelay,
     Link,
-    Napt,
     Outage,
     PeriodicOutage,
     Reorder,
     TraceDelay,
     UniformDelay,
+)
+from lab.wan.napt import Napt
+from lab.wan.profiles import (
+    PAPER_LOSS_RANGE,
+    PAPER_TABLE,
+    PROFILES,
     get_profile,
     load_profile,
     load_profiles,
 )
-from edge_daemon.wan import WanRelay
+from lab.wan.relay import WanRelay
 
 REPO = Path(__file__).resolve().parents[1]
 # Tolerance in standard errors: a false alarm is below 1e-6 per check.
@@ -612,7 +614,7 @@ def test_cli_prints_ready_line_relays_obeys_stdin_and_stops_on_sigterm(tmp_path:
     cmd = [
         sys.executable,
         "-m",
-        "edge_daemon.wan",
+        "lab.wan.relay",
         "--cloud",
         f"127.0.0.1:{cloud.getsockname()[1]}",
         "--profile",
@@ -675,7 +677,7 @@ def test_cli_reports_a_bad_profile_file_with_file_and_key(tmp_path: Path) -> Non
         [
             sys.executable,
             "-m",
-            "edge_daemon.wan",
+            "lab.wan.relay",
             "--cloud",
             "127.0.0.1:1",
             "--profile-file",

@@ -9,7 +9,7 @@ Internet between them::
 
 * Each distinct edge source tuple is one internal flow. It leaves from its own
   outside socket, bound on ``outside_host`` to the mapped port the
-  :class:`~common.wan.Napt` drew from the port range, so the cloud sees the
+  :class:`~lab.wan.napt.Napt` drew from the port range, so the cloud sees the
   mapped tuple, never the internal one. Replies to a mapped port are passed
   back to the internal tuple from the inside socket.
 * The path is edge -> NAT -> WAN -> cloud: an uplink packet is translated when
@@ -18,7 +18,7 @@ Internet between them::
   :data:`RETIRED_LINGER_S`). A downlink packet is delayed first and filtered
   by the NAT on delivery, so replies in flight to a mapping that has since
   expired or been rebound are dropped and counted, as a real NAT drops them.
-* Each flow has its own pair of :class:`~common.wan.Impairment` (one path per
+* Each flow has its own pair of :class:`~lab.wan.impairments.Impairment` (one path per
   edge, like the paper's single plant), seeded from ``seed`` and the order in
   which the flows appeared; outages count from the relay's start and hit every
   flow at once.
@@ -33,7 +33,7 @@ Internet between them::
     rebind | rebind HOST:PORT | outage SECONDS | stats | quit
 
 answered on stdout with ``ok <word> ...``, ``stats {json}`` or ``error <text>``.
-Stdlib only (uvloop when installed), like the rest of the edge side.
+Stdlib only (uvloop when installed), like the edge side it stands beside.
 """
 
 from __future__ import annotations
@@ -59,19 +59,9 @@ from typing import TextIO
 
 from common.config import ConfigError
 from common.protocol import NetTuple
-from common.wan import (
-    IDLE_TIMEOUT_S,
-    PORT_RANGE,
-    PROFILES,
-    Impairment,
-    LinkStats,
-    Napt,
-    NaptStats,
-    Profile,
-    combined_stats,
-    get_profile,
-    load_profiles,
-)
+from lab.wan.impairments import Impairment, LinkStats, combined_stats
+from lab.wan.napt import IDLE_TIMEOUT_S, PORT_RANGE, Napt, NaptStats
+from lab.wan.profiles import PROFILES, Profile, get_profile, load_profiles
 
 #: How long the socket of an ended mapping stays open: it delivers the uplink
 #: packets still in flight and lets the NAT count (and drop) late replies to it.
