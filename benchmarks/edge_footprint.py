@@ -77,6 +77,7 @@ from common.pid import Pid, PidParams
 from common.protocol import Mode
 from edge_daemon.eventloop import EVENT_LOOPS, resolve
 from lab.fake_cloud import FakeCloud, PidAnswer
+from lab.harness import write_edge_toml, write_key
 
 REPO = Path(__file__).resolve().parents[1]
 #: The floor: the daemon's two wake-ups a tick with nothing in them (argv: loop, Ts ns, seconds).
@@ -129,19 +130,21 @@ def _memory_kib(pid: int) -> dict[str, int]:
 
 
 def _config(tmp: Path, cloud_port: int, link: Path) -> Path:
-    key = tmp / "node.key"
-    key.write_text(KEY.hex() + "\n")
-    key.chmod(0o600)
-    path = tmp / "edge.toml"
-    path.write_text(
-        f'node_id = 1\nkey_id = 1\nkey_file = "node.key"\nsample_period_s = {TS}\n'
-        f'[cloud]\nhost = "127.0.0.1"\nport = {cloud_port}\n'
-        '[local]\nhost = "127.0.0.1"\n'
-        f'[serial]\nport = "{link}"\n'
-        "[actuator]\nmin_rad = -0.7\nmax_rad = 0.7\n"
-        f'[session]\ncounter_file = "{tmp / "counter"}"\n'
+    write_key(tmp / "node.key", KEY)
+    return write_edge_toml(
+        tmp / "edge.toml",
+        node_id=1,
+        key_id=1,
+        key_file="node.key",
+        cloud=("127.0.0.1", cloud_port),
+        serial_port=link,
+        top={"sample_period_s": TS},
+        tables={
+            "local": {"host": "127.0.0.1"},
+            "actuator": {"min_rad": -0.7, "max_rad": 0.7},
+            "session": {"counter_file": tmp / "counter"},
+        },
     )
-    return path
 
 
 async def _wait_ready(notify: socket.socket, daemon: asyncio.subprocess.Process) -> None:

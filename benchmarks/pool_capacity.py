@@ -91,9 +91,9 @@ from cloud_pool import ctl
 from common.config import load_cloud_config
 from common.protocol import Mode, NetTuple, Source
 from lab.fake_edge import FakeEdgeFleet, FakeNodeSpec, quantile
+from lab.harness import TomlTable, console_script, free_port, write_cloud_toml, write_key
 from lab.plant import BallBeamParams
 
-BIN = Path(sys.executable).parent
 PERIOD_S = 0.02
 CLOUD_P99_LIMIT_MS = 2.0
 BAD_RATIO_LIMIT = 0.001
@@ -102,34 +102,19 @@ BAD_RATIO_LIMIT = 0.001
 def write_config(directory: Path, n: int, horizon: int, columns: int, lam: float, port: int,
                  workers: int) -> Path:  # fmt: skip
     """A cloud.toml for ``n`` nodes (ids 1..n) with fresh keys; its path."""
-    keys = directory / "keys"
-    keys.mkdir(exist_ok=True)
-    lines = [
-        "[listen]", 'host = "127.0.0.1"', f"port = {port}",
-        "[pool]", f"workers = {workers}", f'control_socket = "{directory / "cloud.sock"}"',
-        "[bind]", "[telemetry]", 'recording = ""',
-    ]  # fmt: skip
+    nodes: list[TomlTable] = []
     for node in range(1, n + 1):
-        key = keys / f"{node}.key"
-        key.write_text(os.urandom(32).hex())
-        key.chmod(0o600)
-        lines += [
-            "[[nodes]]", f"id = {node}", f"key_id = {node}", f'key_file = "{key}"',
-            f"horizon = {horizon}", f"columns = {columns}", f"lambda = {lam}",
-            "dither_rad = 0.01", "u_min_rad = -0.8", "u_max_rad = 0.8",
-            f"reference_m = {0.15 + 0.1 * (node % 10) / 10}",
-        ]  # fmt: skip
-    path = directory / "cloud.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
+        key = directory / "keys" / f"{node}.key"
+        write_key(key)
+        nodes.append({
+            "id": node, "key_id": node, "key_file": key, "horizon": horizon,
+            "columns": columns, "lambda": lam, "dither_rad": 0.01, "u_min_rad": -0.8,
+            "u_max_rad": 0.8, "reference_m": 0.15 + 0.1 * (node % 10) / 10,
+        })  # fmt: skip
+    return write_cloud_toml(
+        directory / "cloud.toml", port=port, control_socket=directory / "cloud.sock",
+        nodes=nodes, pool={"workers": workers},
+    )  # fmt: skip
 
 
 def _cpu_seconds(root: int) -> tuple[float, float]:
@@ -294,11 +279,11 @@ def run_point(n: int, args: argparse.Namespace, pool_cpus: list[int] | None,
     """Measure one node count; a point of the ``points`` list."""
     load_avg = round(os.getloadavg()[0], 2)
     with tempfile.TemporaryDirectory(prefix="dpccs-capacity-") as tmp:
-        path = write_config(Path(tmp), n, args.horizon, args.columns, args.lam, _free_port(),
+        path = write_config(Path(tmp), n, args.horizon, args.columns, args.lam, free_port(),
                             workers)  # fmt: skip
         sock = Path(tmp) / "cloud.sock"
         pool = subprocess.Popen(
-            [str(BIN / "dpccs-cloud"), "serve", "--config", str(path)],
+            [console_script("dpccs-cloud"), "serve", "--config", str(path)],
             stderr=subprocess.PIPE, text=True, preexec_fn=_pinned(pool_cpus),
         )  # fmt: skip
         assert pool.stderr is not None

@@ -5,11 +5,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import os
 import signal
-import socket
 import subprocess
-import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -20,6 +17,7 @@ from cloud_pool.ipc import NodeParams
 from common.config import CloudConfig, load_cloud_config
 from common.protocol import Mode, NetTuple, Source
 from lab.fake_edge import FakeEdgeFleet, FakeNodeSpec
+from lab.harness import TomlTable, console_script, free_port, write_cloud_toml, write_key
 from lab.plant import BallBeamParams
 
 #: Node parameters for the sans-I/O worker tests (test_ipc, test_fleet); vary with
@@ -43,15 +41,6 @@ NODE_PARAMS = NodeParams(
     auto_switch=True,
 )
 
-BIN = Path(sys.executable).parent
-
-
-def free_udp_port() -> int:
-    """A UDP port nobody listens on now (the kernel's pick)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
 
 def write_config(
     directory: Path,
@@ -72,45 +61,37 @@ def write_config(
     Key ids are node id + 1000 so that a mix-up of the two shows. The defaults
     are the loop the issue's tests run: N = 20, j = 100 (2N + j - 1 = 139
     samples, 2.8 s of PID at 50 Hz), lambda = 0.01, a 0.01 rad PRBS dither.
+    A key file already in ``directory/keys`` is kept (a rewritten config serves
+    the same nodes).
     """
-    keys = directory / "keys"
-    keys.mkdir(exist_ok=True)
-    port = free_udp_port() if port is None else port
     refs = references or {}
-    lines = [
-        "[listen]",
-        'host = "127.0.0.1"',
-        f"port = {port}",
-        "[pool]",
-        f"workers = {workers}",
-        f"silent_node_retention_s = {retention_s}",
-        f'control_socket = "{directory / "run" / "cloud.sock"}"',
-        "[bind]",
-        f"lifetime_s = {lifetime_s}",
-        "[telemetry]",
-        'recording = ""',
-    ]
+    nodes: list[TomlTable] = []
     for node in node_ids:
-        key = keys / f"node-{node}.key"
+        key = directory / "keys" / f"node-{node}.key"
         if not key.exists():
-            key.write_text(os.urandom(32).hex() + "\n")
-            key.chmod(0o600)
-        lines += [
-            "[[nodes]]",
-            f"id = {node}",
-            f"key_id = {node + 1000}",
-            f'key_file = "{key}"',
-            f"horizon = {horizon}",
-            f"columns = {columns}",
-            f"lambda = {lam}",
-            f"dither_rad = {dither}",
-            "u_min_rad = -0.8",
-            "u_max_rad = 0.8",
-            f"reference_m = {refs.get(node, 0.2)}",
-        ]
-    path = directory / "cloud.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+            write_key(key)
+        nodes.append(
+            {
+                "id": node,
+                "key_id": node + 1000,
+                "key_file": key,
+                "horizon": horizon,
+                "columns": columns,
+                "lambda": lam,
+                "dither_rad": dither,
+                "u_min_rad": -0.8,
+                "u_max_rad": 0.8,
+                "reference_m": refs.get(node, 0.2),
+            }
+        )
+    return write_cloud_toml(
+        directory / "cloud.toml",
+        port=free_port() if port is None else port,
+        control_socket=directory / "run" / "cloud.sock",
+        nodes=nodes,
+        pool={"workers": workers, "silent_node_retention_s": retention_s},
+        bind={"lifetime_s": lifetime_s},
+    )
 
 
 # --- a running pool ---------------------------------------------------------------------------
@@ -213,7 +194,7 @@ def serve_pool(config_path: Path, *args: str) -> Iterator[Pool]:
     """
     config = load_cloud_config(config_path)
     proc = subprocess.Popen(
-        [str(BIN / "dpccs-cloud"), "serve", "--config", str(config_path), *args],
+        [console_script("dpccs-cloud"), "serve", "--config", str(config_path), *args],
         stderr=subprocess.PIPE,
         text=True,
     )

@@ -6,7 +6,6 @@ import json
 import signal
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,13 +16,12 @@ from pool_config import write_config
 from common.config import load_cloud_config
 from common.protocol import NetTuple
 from common.session import Bound, CloudGoodbye, EdgeSession
-
-BIN = Path(sys.executable).parent
+from lab.harness import console_script
 
 
 def _serve(config: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [str(BIN / "dpccs-cloud"), "serve", "--config", str(config), *extra],
+        [console_script("dpccs-cloud"), "serve", "--config", str(config), *extra],
         capture_output=True,
         text=True,
         timeout=60,
@@ -67,7 +65,7 @@ def test_a_key_file_readable_by_others_is_refused(tmp_path: Path) -> None:
 def running(tmp_path: Path) -> Iterator[tuple[Path, subprocess.Popen[str]]]:
     path = write_config(tmp_path, [1, 2], workers=1)
     proc = subprocess.Popen(
-        [str(BIN / "dpccs-cloud"), "serve", "--config", str(path)],
+        [console_script("dpccs-cloud"), "serve", "--config", str(path)],
         stderr=subprocess.PIPE,
         text=True,
     )
@@ -128,7 +126,7 @@ def test_sigterm_says_goodbye_to_bound_edges_and_exits_0(
 def test_fake_edge_command_reports_json(running: tuple[Path, subprocess.Popen[str]]) -> None:
     path, _ = running
     done = subprocess.run(
-        [str(BIN / "dpccs-fake-edge"), "--config", str(path), "--nodes", "1-2", "--duration",
+        [console_script("dpccs-fake-edge"), "--config", str(path), "--nodes", "1-2", "--duration",
          "1.5", "--rebind-at", "0.7", "--substep", "0.005", "--json"],
         capture_output=True,
         text=True,
@@ -148,14 +146,14 @@ def test_telemetry_recording_is_flushed_on_sigterm(tmp_path: Path) -> None:
     path = write_config(tmp_path, [1], workers=1)
     rrd = tmp_path / "run.rrd"
     proc = subprocess.Popen(
-        [str(BIN / "dpccs-cloud"), "serve", "--config", str(path), "--rrd", str(rrd)],
+        [console_script("dpccs-cloud"), "serve", "--config", str(path), "--rrd", str(rrd)],
         stderr=subprocess.PIPE,
         text=True,
     )
     assert proc.stderr is not None
     assert "serving 1 nodes" in proc.stderr.readline()
     done = subprocess.run(
-        [str(BIN / "dpccs-fake-edge"), "--config", str(path), "--duration", "1.0",
+        [console_script("dpccs-fake-edge"), "--config", str(path), "--duration", "1.0",
          "--substep", "0.005", "--json"],
         capture_output=True,
         text=True,

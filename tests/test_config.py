@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 import shutil
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from common.config import (
     reference_markdown,
 )
 from common.protocol import MAX_HORIZON
+from lab.harness import write_key
 
 REPO = Path(__file__).resolve().parents[1]
 DELETE = object()
@@ -92,14 +92,6 @@ def edit(table: dict[str, Any], dotted: str, value: object) -> None:
 
 
 # --- fixtures ------------------------------------------------------------------------------
-
-
-def write_key(path: Path, n_bytes: int = 32, mode: int = 0o600) -> bytes:
-    secret = secrets.token_bytes(n_bytes)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(secret.hex() + "\n")
-    path.chmod(mode)
-    return secret
 
 
 def edge_table() -> dict[str, Any]:

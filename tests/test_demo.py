@@ -22,8 +22,8 @@ from typing import Any
 import pytest
 
 from lab.demo import build_parser
+from lab.harness import console_script
 
-BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
 
 NODE_KEYS = {
@@ -97,7 +97,7 @@ def test_demo_writes_plots_and_a_recording_dpccs_analyze_reads(demo_run: tuple[P
     # Progress lines show each node's mode and |y - r| (the pool's status carries y).
     assert re.search(r"\| n1 DDPC +\d+\.\dmm \| n2 DDPC +\d+\.\dmm", stdout), stdout[-2000:]
     analyzed = subprocess.run(
-        [str(BIN / "dpccs-analyze"), str(out / "recording.rrd"), "--json"],
+        [console_script("dpccs-analyze"), str(out / "recording.rrd"), "--json"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -141,6 +141,6 @@ def test_the_demo_defaults_and_the_experiment_help() -> None:
     assert (args.nodes, args.duration, args.profile) == (3, 60.0, "paper-beijing-17h")
     assert (args.compensator, args.out) == ("aligned", Path("demo-out"))
     helped = subprocess.run(
-        [str(BIN / "dpccs"), "experiment", "paper", "--help"], capture_output=True, text=True
+        [console_script("dpccs"), "experiment", "paper", "--help"], capture_output=True, text=True
     )
     assert helped.returncode == 0 and "--quick" in helped.stdout

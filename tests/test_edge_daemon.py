@@ -28,7 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import pytest
@@ -38,6 +38,7 @@ from edge_daemon.daemon import StartupError, counter_epoch
 from edge_daemon.drive_protocol import SEQ_MODULUS, Ping, Report, Safe, Status
 from edge_daemon.sampling import STALE_LIMIT_TICKS, DriveSampler, Histogram, ReadingKind
 from lab.fake_cloud import FakeCloud
+from lab.harness import TomlTable, write_edge_toml, write_key
 
 REPO = Path(__file__).resolve().parents[1]
 KEY = bytes(range(32))
@@ -80,15 +81,15 @@ class Rig:
         self,
         tmp: Path,
         *,
-        serial: str = "",
-        compensator: str = "",
+        serial: TomlTable | None = None,
+        compensator: TomlTable | None = None,
         daemon_args: tuple[str, ...] = (),
         python_flags: tuple[str, ...] = (),
         watchdog_usec: int | None = None,
     ) -> None:
         self.tmp = tmp
-        self._serial = serial
-        self._compensator = compensator
+        self._serial = serial or {}
+        self._compensator = compensator or {}
         self._daemon_args = daemon_args
         self._python_flags = python_flags
         self._watchdog_usec = watchdog_usec
@@ -157,38 +158,27 @@ class Rig:
         assert self.drive.stdout is not None and self.drive.stderr is not None
         self.drive_out = Lines(self.drive.stdout, self.progress)
         self.drive_err = Lines(self.drive.stderr, self.progress)
-        key = self.tmp / "node.key"
-        key.write_text(KEY.hex() + "\n")
-        key.chmod(0o600)
-        config = self.tmp / "edge.toml"
-        config.write_text(
-            f"""
-node_id = 1
-key_id = 1
-key_file = "node.key"
-sample_period_s = {TS}
-[cloud]
-host = "127.0.0.1"
-port = {port}
-[local]
-host = "127.0.0.1"
-[serial]
-port = "{link}"
-timeout_s = 0.008
-{self._serial}
-[actuator]
-min_rad = -0.7
-max_rad = 0.7
-[compensator]
-policy = "aligned"
-{self._compensator}
-[fallback]
-reference_m = 0.2
-[session]
-hello_retry_s = 0.2
-hello_retry_max_s = 1.0
-counter_file = "{self.tmp / "counter"}"
-"""
+        write_key(self.tmp / "node.key", KEY)
+        config = write_edge_toml(
+            self.tmp / "edge.toml",
+            node_id=1,
+            key_id=1,
+            key_file="node.key",
+            cloud=("127.0.0.1", port),
+            serial_port=link,
+            top={"sample_period_s": TS},
+            tables={
+                "local": {"host": "127.0.0.1"},
+                "serial": {"timeout_s": 0.008, **self._serial},
+                "actuator": {"min_rad": -0.7, "max_rad": 0.7},
+                "compensator": {"policy": "aligned", **self._compensator},
+                "fallback": {"reference_m": 0.2},
+                "session": {
+                    "hello_retry_s": 0.2,
+                    "hello_retry_max_s": 1.0,
+                    "counter_file": self.tmp / "counter",
+                },
+            },
         )
         env = {k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}
         env["NOTIFY_SOCKET"] = self.notify_path
@@ -389,7 +379,7 @@ def test_applies_the_prescribed_element_each_tick_and_stops_safe(
 def test_cloud_silence_falls_back_within_the_limit_and_returns(tmp_path: Path) -> None:
     async def scenario() -> None:
         # A silence limit beyond the sequence's length: its end decides, to the tick.
-        async with Rig(tmp_path, compensator=f"silence_limit_s = {SILENCE_S}") as r:
+        async with Rig(tmp_path, compensator={"silence_limit_s": SILENCE_S}) as r:
             await r.until(lambda: len(r.cloud_samples()) >= 50, "cloud control")
             r.cloud.answering = False
             silent_from = max(s.k for s in r.samples)
@@ -579,18 +569,20 @@ def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def _config(tmp_path: Path, extra: str = "") -> Path:
-    key = tmp_path / "node.key"
-    key.write_text(KEY.hex())
-    key.chmod(0o600)
-    path = tmp_path / "edge.toml"
-    path.write_text(
-        'node_id = 1\nkey_id = 1\nkey_file = "node.key"\n'
-        '[cloud]\nhost = "127.0.0.1"\nport = 47000\n'
-        '[serial]\nport = "/dev/ttyUSB0"\n'
-        f"[actuator]\nmin_rad = -0.7\nmax_rad = 0.7\n{extra}"
+def _config(tmp_path: Path, tables: Mapping[str, TomlTable] | None = None) -> Path:
+    """A minimal edge.toml (no drive or cloud behind it); ``tables`` adds keys."""
+    write_key(tmp_path / "node.key", KEY)
+    extra = dict(tables or {})
+    actuator = {"min_rad": -0.7, "max_rad": 0.7, **extra.pop("actuator", {})}
+    return write_edge_toml(
+        tmp_path / "edge.toml",
+        node_id=1,
+        key_id=1,
+        key_file="node.key",
+        cloud=("127.0.0.1", 47000),
+        serial_port="/dev/ttyUSB0",
+        tables={"actuator": actuator, **extra},
     )
-    return path
 
 
 def test_check_validates_and_summarises_the_configuration(tmp_path: Path) -> None:
@@ -601,7 +593,7 @@ def test_check_validates_and_summarises_the_configuration(tmp_path: Path) -> Non
 
 
 def test_a_bad_configuration_is_one_line_and_exit_2(tmp_path: Path) -> None:
-    path = _config(tmp_path, "safe_rad = 0.9\n")
+    path = _config(tmp_path, {"actuator": {"safe_rad": 0.9}})
     for args in (("--check",), ()):
         done = _cli("--config", str(path), *args)
         assert done.returncode == 2
@@ -621,7 +613,7 @@ def test_help_explains_the_options() -> None:
 
 
 def test_a_startup_failure_is_one_line_and_exit_1(tmp_path: Path) -> None:
-    path = _config(tmp_path, f'[session]\ncounter_file = "{tmp_path / "no" / "dir" / "c"}"\n')
+    path = _config(tmp_path, {"session": {"counter_file": tmp_path / "no" / "dir" / "c"}})
     done = _cli("--config", str(path))
     assert done.returncode == 1
     (line,) = done.stderr.splitlines()

@@ -24,11 +24,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from pool_config import BIN, Pool, in_ddpc, poll, serve_pool, write_config
+from pool_config import Pool, in_ddpc, poll, serve_pool, write_config
 
 from common.protocol import Direction, Mode, NetTuple, Source, TagKey, seal
 from common.protocol import Sample as SampleMsg
 from lab.fake_edge import FakeEdgeFleet, NodeRecord, quantile
+from lab.harness import console_script
 
 LIFETIME_S = 3.0
 HORIZON = 20
@@ -249,7 +250,7 @@ def test_flood_of_unauthenticated_and_replayed_datagrams_changes_nothing(pool: P
 
 def _ctl(pool: Pool, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [str(BIN / "dpccs-ctl"), "--socket", str(pool.socket), *args],
+        [console_script("dpccs-ctl"), "--socket", str(pool.socket), *args],
         capture_output=True,
         text=True,
         timeout=30,

@@ -49,6 +49,7 @@ from cloud_pool.front import TelemetryTap
 from common.compensator import delay_unit
 from common.protocol import Control, Mode, Sample, Source
 from lab.fake_edge import FakeEdgeFleet, NodeRecord
+from lab.harness import free_port
 from telemetry import layout
 from telemetry.analyze import Recording
 from telemetry.records import ExchangeRecord, Record
@@ -365,12 +366,6 @@ def test_skipped_late_events_and_binds(recorded: tuple[Served, Recording]) -> No
 # --- 2. a viewer that is down ----------------------------------------------------------------
 
 
-def _closed_tcp_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 def _attached(telemetry: dict[str, Any] | None) -> bool:
     """No sink, or every output has handed a batch to Rerun."""
     return telemetry is None or all(o["batches_sent"] > 0 for o in telemetry["outputs"].values())
@@ -458,7 +453,7 @@ class Misses:
 
 @pytest.mark.timeout(120)
 def test_an_unreachable_viewer_leaves_the_loop_alone(tmp_path: Path) -> None:
-    url = f"rerun+http://127.0.0.1:{_closed_tcp_port()}/proxy"
+    url = f"rerun+http://127.0.0.1:{free_port(socket.SOCK_STREAM)}/proxy"
     configs = []
     for name in ("baseline", "down"):
         (tmp_path / name).mkdir()

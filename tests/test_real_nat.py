@@ -31,7 +31,6 @@ import dataclasses
 import json
 import os
 import subprocess
-import sys
 from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any, NoReturn, TypeVar
@@ -53,12 +52,12 @@ from pool_config import poll, pool_status, status_line, write_config
 from common.config import CloudConfig, load_cloud_config
 from common.protocol import Mode, NetTuple, Source
 from lab.fake_edge import FakeEdgeFleet, FakeNodeSpec
+from lab.harness import console_script
 from lab.plant import BallBeamParams
 
 pytestmark = pytest.mark.netns
 
 
-BIN = Path(sys.executable).parent
 HORIZON = 20
 COLUMNS = 100
 TS = 0.02
@@ -122,7 +121,7 @@ class Lab:
     def ctl_cli_status(self) -> dict[str, Any]:
         """``dpccs-ctl status --json`` as an operator runs it."""
         out = subprocess.run(
-            [str(BIN / "dpccs-ctl"), "--socket", str(self.control_socket), "status", "--json"],
+            [console_script("dpccs-ctl"), "--socket", str(self.control_socket), "status", "--json"],
             capture_output=True,
             text=True,
             timeout=20,
@@ -174,7 +173,7 @@ def _start_pool(topo: Topology, tmp: Path) -> tuple[CloudConfig, Process]:
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}  # 2 shared cores: no BLAS threads
     pool = topo.spawn(
         topo.cloud,
-        [str(BIN / "dpccs-cloud"), "serve", "--config", str(path), "--log-level", "INFO"],
+        [console_script("dpccs-cloud"), "serve", "--config", str(path), "--log-level", "INFO"],
         name="dpccs-cloud",
         env=env,
     )
@@ -188,7 +187,7 @@ def _start_relay(topo: Topology, tmp: Path) -> tuple[Process, NetTuple]:
     relay = topo.spawn(
         topo.edge,
         [
-            str(BIN / "dpccs-wan"),
+            console_script("dpccs-wan"),
             "--inside", f"{EDGE_ADDR}:0",
             "--cloud", f"{CLOUD_ADDR}:{CLOUD_PORT}",
             "--outside-host", EDGE_ADDR,

@@ -26,6 +26,7 @@ from rerun.chunk import RrdReader
 from common.compensator import delay_unit
 from common.delay import DelayEstimator, DelayFigures, ExchangeStamps
 from common.protocol import Control, Mode, Sample, Source
+from lab.harness import free_port
 from telemetry import layout
 from telemetry.records import (
     BindEvent,
@@ -426,19 +427,13 @@ def test_queue_drops_the_oldest_and_counts(tmp_path: Path) -> None:
     assert rows[layout.node_path(1, layout.OUTPUT)].k == list(range(15, 25))
 
 
-def closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.mark.timeout(90)
 def test_unreachable_viewer_blocks_nothing(tmp_path: Path) -> None:
     """gRPC to a port nobody listens on: submit() returns, drops are counted, the
     file still gets every logged record and close() returns (after Rerun's own
     ~5 s tries to attach to the dead endpoint and to let go of it)."""
     path = tmp_path / "down.rrd"
-    url = f"rerun+http://127.0.0.1:{closed_port()}/proxy"
+    url = f"rerun+http://127.0.0.1:{free_port(socket.SOCK_STREAM)}/proxy"
     config = SinkConfig.new(
         rrd_path=path,
         connect_url=url,
@@ -469,7 +464,7 @@ def test_unreachable_viewer_blocks_nothing(tmp_path: Path) -> None:
 @pytest.mark.timeout(90)
 def test_a_live_viewer_confirms_delivery(tmp_path: Path) -> None:
     """gRPC to a server that is up (another sink serving): nothing pending, nothing dropped."""
-    port = closed_port()
+    port = free_port(socket.SOCK_STREAM)
     server = TelemetrySink(SinkConfig.new(serve=True, serve_port=port, flush_interval_s=3600.0))
     try:
         url = f"rerun+http://127.0.0.1:{port}/proxy"
@@ -486,7 +481,7 @@ def test_a_live_viewer_confirms_delivery(tmp_path: Path) -> None:
 
 
 def test_serve_binds_loopback(tmp_path: Path) -> None:
-    port = closed_port()
+    port = free_port(socket.SOCK_STREAM)
     sink = TelemetrySink(SinkConfig.new(serve=True, serve_port=port, flush_interval_s=3600.0))
     try:
         assert sink.serve_url == f"rerun+http://127.0.0.1:{port}/proxy"
