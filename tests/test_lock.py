@@ -77,6 +77,10 @@ def everything() -> list[str]:
     named = list(PYPROJECT["project"]["dependencies"])
     for requirements in extras.values():
         named += requirements
+    # An extra made of other extras (lab = dpccs[edge,cloud]) names the project
+    # itself, which no lock pins: those extras' own requirements are checked.
+    own = canonicalize_name(PYPROJECT["project"]["name"])
+    named = [r for r in named if canonicalize_name(Requirement(r).name) != own]
     return named + BUILD_TOOLS
 
 
