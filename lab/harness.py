@@ -411,7 +411,7 @@ def write_cloud_toml(
     document: dict[str, TomlTable | Sequence[TomlTable]] = {
         "listen": {"host": host, "port": port},
         "pool": {**(pool or {}), "control_socket": control_socket},
-        "bind": dict(bind or {}),
+        **({} if bind is None else {"bind": bind}),
         "telemetry": {"recording": ""},
         "nodes": list(nodes),
     }
