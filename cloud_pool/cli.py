@@ -14,6 +14,9 @@ counters as JSON (:class:`telemetry.sink.SinkStats`, drops per output included).
 
 Once serving, one line goes to stderr:
 ``dpccs-cloud: serving <n> nodes on <host>:<port> with <w> workers; control socket <path>``.
+Under systemd (``Type=notify``, ``WatchdogSec=``) the pool then sends ``READY=1``,
+pings the watchdog from its event loop (a stuck loop is restarted) and keeps
+``STATUS=`` current (:class:`~common.notify.Notifier`); from a shell nothing changes.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import logging
 import os
 import signal
 import sys
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -35,6 +38,7 @@ from cloud_pool.control_api import ControlServer
 from cloud_pool.front import Front
 from cloud_pool.pool import spawn_context
 from common.config import CloudConfig, ConfigError, load_cloud_config
+from common.notify import Notifier
 
 if TYPE_CHECKING:
     from telemetry.sink import TelemetrySink
@@ -43,6 +47,8 @@ log = logging.getLogger("dpccs-cloud")
 
 EXIT_OK = 0
 EXIT_START = 2
+#: How often STATUS= is refreshed under systemd (s).
+STATUS_INTERVAL_S = 5.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -113,6 +119,56 @@ def _telemetry(config: CloudConfig, args: argparse.Namespace) -> TelemetrySink |
     return TelemetrySink(sink_config)
 
 
+class _ServiceManager:
+    """The serving pool's side of sd_notify: READY, WATCHDOG and STATUS from the event loop.
+
+    The pings are loop callbacks, so they stop when the loop is stuck and systemd
+    restarts the service. Outside systemd the notifier is disabled and nothing is
+    scheduled.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, front: Front, notifier: Notifier) -> None:
+        self._loop = loop
+        self._front = front
+        self._notifier = notifier
+        self._timers: list[asyncio.TimerHandle] = []
+
+    def ready(self) -> None:
+        if not self._notifier.enabled:
+            return
+        self._notifier.ready(self._status_text())
+        interval = self._notifier.watchdog_interval_s
+        if interval is not None:
+            # A quarter of WATCHDOG_USEC: two pings may be lost before systemd gives up.
+            self._every(interval / 4, self._notifier.watchdog)
+        self._every(STATUS_INTERVAL_S, lambda: self._notifier.status(self._status_text()))
+
+    def _every(self, period_s: float, action: Callable[[], None]) -> None:
+        def fire() -> None:
+            action()
+            self._timers[index] = self._loop.call_later(period_s, fire)
+
+        index = len(self._timers)
+        self._timers.append(self._loop.call_later(period_s, fire))
+
+    def _status_text(self) -> str:
+        front = self._front
+        sup = front.supervisor
+        alive = sum(sup.alive(i) for i in range(sup.workers))
+        return (
+            f"serving {len(front.config.nodes)} nodes, {len(front.core.endpoint.table)} bound, "
+            f"{alive}/{sup.workers} workers alive"
+        )
+
+    def stopping(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+        self._notifier.stopping("stopping: goodbye to the edges, workers joined")
+
+    def close(self) -> None:
+        self._notifier.close()
+
+
 async def _serve(config: CloudConfig, args: argparse.Namespace, workers: int) -> int:
     try:
         sink = _telemetry(config, args)
@@ -150,9 +206,13 @@ async def _serve(config: CloudConfig, args: argparse.Namespace, workers: int) ->
         file=sys.stderr,
         flush=True,
     )
+    manager = _ServiceManager(loop, front, Notifier())
+    manager.ready()
     await front.stopped.wait()
+    manager.stopping()
     await front.shutdown()
     await control.close()
+    manager.close()
     if sink is not None:
         # One line an operator (or a test) can read the telemetry losses from.
         stats = dataclasses.asdict(sink.close())

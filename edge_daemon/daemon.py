@@ -8,7 +8,7 @@ lateness, skipped ticks). The adapters are
 :class:`~edge_daemon.timer.PeriodicTimer` (the tick's wake-up),
 :class:`~edge_daemon.drive.DriveLink` (the serial port),
 :class:`~edge_daemon.uplink.Uplink` (the cloud's UDP socket) and
-:class:`~edge_daemon.notify.Notifier` (sd_notify).
+:class:`~common.notify.Notifier` (sd_notify).
 
 Per tick, all in the timer's callback (``docs/edge.md`` has the whole story)::
 
@@ -49,6 +49,7 @@ from pathlib import Path
 
 from common.compensator import Compensator
 from common.config import EdgeConfig
+from common.notify import Notifier
 from common.pid import Pid
 from common.protocol import Mode, NetTuple, Source
 from common.replay import EPOCH_MAX
@@ -57,7 +58,6 @@ from edge_daemon.core import EdgeCore, TickResult
 from edge_daemon.drive import DriveLink, LinkChange, LinkState, SerialConfig
 from edge_daemon.drive_protocol import Frame, Report, Status
 from edge_daemon.eventloop import resolve
-from edge_daemon.notify import Notifier
 from edge_daemon.sampling import DriveSampler, Histogram, ReadingKind
 from edge_daemon.ticker import Tick, TickSchedule
 from edge_daemon.timer import PeriodicTimer

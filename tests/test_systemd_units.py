@@ -13,10 +13,10 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from systemd_box import unit_copy
 
 REPO = Path(__file__).resolve().parents[1]
 UNITS = {"dpccs-edge.service": "dpccs-edge", "dpccs-cloud.service": "dpccs-cloud"}
@@ -44,14 +44,11 @@ def _verify(tool: str, unit: Path) -> subprocess.CompletedProcess[str]:
 
 
 def _local_copy(name: str, program: str, into: Path) -> Path:
-    text = (REPO / "systemd" / name).read_text()
-    entry = Path(sys.executable).parent / program
-    if not os.access(entry, os.X_OK):
-        _need(program, f"{entry} missing: install the checkout (pip install -e .)")
-    assert text.count(f"ExecStart={INSTALLED}{program} ") == 1, "ExecStart= changed shape"
-    copy = into / name
-    copy.write_text(text.replace(f"ExecStart={INSTALLED}{program} ", f"ExecStart={entry} "))
-    return copy
+    try:
+        return unit_copy(name, program, into)
+    except FileNotFoundError as err:
+        _need(program, str(err))
+        raise
 
 
 @pytest.mark.parametrize("name", sorted(UNITS))

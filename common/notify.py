@@ -1,5 +1,8 @@
 """A tiny sd_notify(3) client: READY, STATUS, WATCHDOG and STOPPING.
 
+Both daemons use it (``dpccs-edge`` and ``dpccs-cloud serve``, each
+``Type=notify`` with a watchdog); it is the one I/O module of :mod:`common`.
+
 systemd passes ``NOTIFY_SOCKET`` (a path, or ``@name`` for the abstract
 namespace) to a ``Type=notify`` service and ``WATCHDOG_USEC`` when
 ``WatchdogSec=`` is set. Outside systemd both are absent and every call is a
