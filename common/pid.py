@@ -113,6 +113,15 @@ class Pid:
         self._derivative = 0.0
         self._y_prev: float | None = None
 
+    def restart_integral(self) -> None:
+        """Empty the integral, keeping the derivative filter (it holds the ball's velocity).
+
+        For a takeover that must not continue the input applied so far: the next
+        :meth:`update` is the proportional and derivative action on the measured
+        state alone (the safety guard's takeover from a wrong cloud).
+        """
+        self._integral = 0.0
+
     def track(self, u_applied: float, r: float, y: float, dt: float | None = None) -> None:
         """Follow an input applied by someone else, so that taking over is bumpless.
 

@@ -28,8 +28,9 @@ from dataclasses import dataclass
 
 MAGIC = b"DP"
 #: Bumped with every layout change, so that an older peer is dropped as BAD_VERSION
-#: rather than misread (2: CONTROL carries the reference; see ``docs/protocol.md``).
-VERSION = 2
+#: rather than misread (2: CONTROL carries the reference; 3: a SAMPLE's mode may be
+#: GUARD; see ``docs/protocol.md``).
+VERSION = 3
 #: No datagram is larger than this (keeps clear of IPv6's 1280-byte minimum MTU).
 MAX_DATAGRAM = 1200
 TAG_LEN = 16
@@ -64,6 +65,7 @@ class Mode(enum.IntEnum):
     DDPC = 1  # cloud data-driven predictive control
     FALLBACK = 2  # the edge's local safe controller
     HOLD = 3  # nothing yet: the edge holds the safe command
+    GUARD = 4  # the edge's safety guard overrode the cloud: its local PID holds the plant
 
 
 class Source(enum.IntEnum):

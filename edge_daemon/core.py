@@ -10,10 +10,17 @@ socket, port or clock: the daemon (serial port + UDP) and the fake edge nodes
 Per tick ``k`` (the caller has just read ``y(k)`` from the drive)::
 
     choice = compensator.choose(k)            # element of the newest sequence
-    if choice is FRESH/CONTINUED:  u = choice.u   (mode of that sequence)
+    verdict = guard.update(k, y)              # can the ball still be stopped?
+    if verdict.engaged:            u = fallback PID   (mode GUARD, whatever the cloud sent)
+    elif choice is FRESH/CONTINUED: u = choice.u   (mode of that sequence)
     else:                          u = fallback PID   (mode FALLBACK)
     u = limits.clamp(u)                       # whatever produced it
     Sample(k, now, u, y, edge figures) -> cloud
+
+The :class:`~common.guard.SafetyGuard` (Simplex) has priority over the
+compensator: while it is engaged the cloud's sequences are received and held
+but not applied, and every SAMPLE says GUARD, so the cloud knows which of its
+sequences were overridden.
 
 The fallback PID tracks every applied input, so taking over from the cloud is
 bumpless; handing back is immediate (the cloud's DDPC anchors on the inputs it
@@ -28,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from common.compensator import Choice, Compensator, OfferStatus
+from common.guard import GuardVerdict, SafetyGuard
 from common.pid import Pid
 from common.protocol import DropReason, Mode, NetTuple, Sample, Source
 from common.session import Bound, CloudGoodbye, ControlReceived, Dropped, EdgeSession, Rejected
@@ -62,6 +70,7 @@ class TickResult:
     choice: Choice
     datagrams: list[bytes]  # to send to the cloud
     switch: ModeSwitch | None
+    guard: GuardVerdict | None = None  # None without a guard
 
 
 @dataclass(slots=True)
@@ -74,6 +83,8 @@ class EdgeCounters:
     controls_ignored: int = 0
     fallback_entries: int = 0
     fallback_ticks: int = 0
+    guard_entries: int = 0  # the guard took the plant from the cloud or the fallback
+    guard_ticks: int = 0
     rejects: int = 0
     drops: dict[DropReason, int] = field(default_factory=lambda: dict.fromkeys(DropReason, 0))
 
@@ -94,6 +105,9 @@ class EdgeCore:
         The fallback's reference until the first accepted CONTROL brings the cloud's.
     sample_period_ns
         Ts.
+    guard
+        The Simplex safety guard; ``None`` runs without one (tests of the
+        compensator alone).
     """
 
     def __init__(
@@ -104,8 +118,10 @@ class EdgeCore:
         fallback: Pid,
         reference: float,
         sample_period_ns: int,
+        guard: SafetyGuard | None = None,
     ) -> None:
         self.session = session
+        self.guard = guard
         self.compensator = compensator
         self.fallback = fallback
         self.reference = reference
@@ -178,14 +194,29 @@ class EdgeCore:
         choice = self.compensator.choose(k, now_ns, self._u_prev)
         source = choice.source
         from_cloud = source is Source.FRESH or source is Source.CONTINUED
-        if from_cloud:
+        verdict = None if self.guard is None else self.guard.update(k, y)
+        if verdict is not None and verdict.engaged:
+            if verdict.entered:
+                self.counters.guard_entries += 1
+                # Not bumpless on purpose: the integral tracked the input that is running
+                # the ball into an end; continuing it brakes too late (docs/edge.md).
+                # The derivative filter kept tracking y, so braking starts at once.
+                self.fallback.restart_integral()
+            self.counters.guard_ticks += 1
+            u = self.compensator.limits.clamp(
+                self.fallback.update(self.reference, y, self._dt), self._u_prev, self._dt
+            )
+            mode = Mode.GUARD
+            from_cloud = False
+        elif from_cloud:
             assert choice.mode is not None
             u, mode = choice.u, choice.mode
             # Keep the fallback's state consistent with what the plant gets.
             self.fallback.track(u, self.reference, y, self._dt)
         else:
             if self._mode in (Mode.PID, Mode.DDPC):
-                # Taking over from the cloud (start-up is not counted as a fallback).
+                # Taking over from the cloud (start-up and the guard's hand-back are not
+                # counted as a fallback).
                 self.counters.fallback_entries += 1
             self.counters.fallback_ticks += 1
             u = self.compensator.limits.clamp(
@@ -214,7 +245,7 @@ class EdgeCore:
             )
             datagrams.append(self.session.sample(sample, now_ns / _NS))
             self.counters.samples_sent += 1
-        return TickResult(u, mode, choice, datagrams, switch)
+        return TickResult(u, mode, choice, datagrams, switch, verdict)
 
     def status_line(self) -> str:
         """One line for systemd's STATUS= and the logs."""
@@ -224,5 +255,6 @@ class EdgeCore:
         nat = f" via {mapped}" if mapped is not None and mapped != self.session.internal else ""
         return (
             f"{self._mode.name} {bound}{nat}, delay {delay}, "
-            f"losses {self.compensator.losses}, fallbacks {self.counters.fallback_entries}"
+            f"losses {self.compensator.losses}, fallbacks {self.counters.fallback_entries}, "
+            f"guard {self.counters.guard_entries}"
         )
