@@ -41,6 +41,7 @@ from typing import Any, cast
 
 from common.compensator import ActuatorLimits, Compensator
 from common.config import CloudConfig, ConfigError, NodeConfig, load_cloud_config
+from common.guard import GuardParams, SafetyGuard
 from common.pid import Pid, PidParams
 from common.plant import BallBeam, BallBeamParams
 from common.protocol import Mode, NetTuple, Source
@@ -78,6 +79,8 @@ class FakeNodeSpec:
     u_max: float
     fallback_gains: tuple[float, float, float, float] = (9.0, 3.0, 7.5, 10.0)
     plant: BallBeamParams = dataclasses.field(default_factory=BallBeamParams)
+    #: The edge's safety guard (the paper's ball-beam by default); None runs without one.
+    guard: GuardParams | None = dataclasses.field(default_factory=GuardParams)
 
     @classmethod
     def from_config(cls, node: NodeConfig, plant: BallBeamParams) -> FakeNodeSpec:
@@ -264,6 +267,9 @@ class FakeNode:
             fallback=Pid(PidParams(kp, ki, kd, fn, spec.u_min, spec.u_max)),
             reference=spec.reference,
             sample_period_ns=spec.sample_period_ns,
+            guard=None
+            if spec.guard is None
+            else SafetyGuard(spec.guard, spec.sample_period_ns / 1e9),
         )
         self.schedule = TickSchedule(spec.sample_period_ns / 1e9, start_ns / 1e9)
         self._send(self.core.start(start_ns))

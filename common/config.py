@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from common import defaults
 from common.compensator import ActuatorLimits, CompensatorPolicy
+from common.guard import GuardParams
 from common.pid import PidParams
 from common.protocol import MAX_HORIZON, check_horizon
 
@@ -645,6 +646,105 @@ class FallbackConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class GuardConfig:
+    """``[guard]``: the Simplex safety guard (``docs/edge.md``); defaults: the paper's ball-beam."""
+
+    enabled: bool = field(
+        default=True,
+        metadata=_meta(_Bool(), "Run the guard; false only for experiments without it."),
+    )
+    low_end_m: float = field(
+        default=defaults.GUARD_LOW_END_M,
+        metadata=_meta(_Float(), "Position of the low end stop as the sensor reads it (m)."),
+    )
+    high_end_m: float = field(
+        default=defaults.GUARD_HIGH_END_M,
+        metadata=_meta(_Float(), "Position of the high end stop (m); above low_end_m."),
+    )
+    margin_m: float = field(
+        default=defaults.GUARD_MARGIN_M,
+        metadata=_meta(
+            _Float(0.0, 10.0), "Closest the worst-case stopping point may come to an end (m)."
+        ),
+    )
+    release_margin_m: float = field(
+        default=defaults.GUARD_RELEASE_MARGIN_M,
+        metadata=_meta(
+            _Float(0.0, 10.0, lo_open=True),
+            "The same distance needed to hand back to the cloud (m); above margin_m.",
+        ),
+    )
+    deceleration_m_s2: float = field(
+        default=defaults.GUARD_DECELERATION_M_S2,
+        metadata=_meta(
+            _Float(0.0, 100.0, lo_open=True),
+            "Largest acceleration the beam gives the ball (m/s²): m/(m + J_b/R²)·g·sin(α_max).",
+        ),
+    )
+    reaction_time_s: float = field(
+        default=defaults.GUARD_REACTION_TIME_S,
+        metadata=_meta(
+            _Float(0.0, 10.0),
+            "Dead time from reading y to the gear moving: a tick, the drive's round trip, "
+            "the servo's lag (s).",
+        ),
+    )
+    turn_time_s: float = field(
+        default=defaults.GUARD_TURN_TIME_S,
+        metadata=_meta(
+            _Float(0.0, 10.0), "Time the gear takes from one angle limit to the other (s)."
+        ),
+    )
+    position_noise_m: float = field(
+        default=defaults.GUARD_POSITION_NOISE_M,
+        metadata=_meta(
+            _Float(0.0, 1.0), "Standard deviation of the position sensor, quantisation included (m)."
+        ),
+    )
+    window: int = field(
+        default=defaults.GUARD_WINDOW,
+        metadata=_meta(_Int(3, 1000), "Samples of the least-squares velocity estimate."),
+    )
+    hold_s: float = field(
+        default=defaults.GUARD_HOLD_S,
+        metadata=_meta(
+            _Float(0.0, 600.0), "Least time the local PID keeps the plant after the last unsafe tick (s)."
+        ),
+    )
+
+    def params(self) -> GuardParams | None:
+        """The guard's parameters; ``None`` when it is disabled."""
+        if not self.enabled:
+            return None
+        return GuardParams(
+            low_end_m=self.low_end_m,
+            high_end_m=self.high_end_m,
+            margin_m=self.margin_m,
+            release_margin_m=self.release_margin_m,
+            deceleration_m_s2=self.deceleration_m_s2,
+            reaction_time_s=self.reaction_time_s,
+            turn_time_s=self.turn_time_s,
+            position_noise_m=self.position_noise_m,
+            window=self.window,
+            hold_s=self.hold_s,
+        )
+
+    def _check(self) -> Iterator[tuple[str, str]]:
+        yield from _check_order("low_end_m", self.low_end_m, "high_end_m", self.high_end_m)
+        if self.release_margin_m <= self.margin_m:
+            yield (
+                "release_margin_m",
+                f"got {self.release_margin_m:g}; allowed: above margin_m = {self.margin_m:g}",
+            )
+        elif 2 * self.release_margin_m >= self.high_end_m - self.low_end_m:
+            yield (
+                "release_margin_m",
+                f"got {self.release_margin_m:g}; allowed: below half the beam, "
+                f"(high_end_m - low_end_m)/2 = {(self.high_end_m - self.low_end_m) / 2:g}",
+            )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class SessionConfig:
     """``[session]``: bind keeping with the cloud."""
 
@@ -705,6 +805,7 @@ class EdgeConfig:
         metadata=_meta(_Table(CompensatorConfig), "Compensator.")
     )
     fallback: FallbackConfig = field(metadata=_meta(_Table(FallbackConfig), "Local fallback PID."))
+    guard: GuardConfig = field(metadata=_meta(_Table(GuardConfig), "Safety guard."))
     session: SessionConfig = field(metadata=_meta(_Table(SessionConfig), "Session timers."))
 
     @property

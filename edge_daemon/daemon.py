@@ -49,6 +49,7 @@ from pathlib import Path
 
 from common.compensator import Compensator
 from common.config import EdgeConfig
+from common.guard import SafetyGuard
 from common.pid import Pid
 from common.protocol import Mode, NetTuple, Source
 from common.replay import EPOCH_MAX
@@ -172,12 +173,14 @@ def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: i
     compensator = Compensator(
         config.sample_period_ns, limits, config.compensator.policy, config.silence_limit_ns
     )
+    guard = config.guard.params()
     return EdgeCore(
         session=session,
         compensator=compensator,
         fallback=Pid(config.fallback.params(limits)),
         reference=config.fallback.reference_m,
         sample_period_ns=config.sample_period_ns,
+        guard=None if guard is None else SafetyGuard(guard, config.sample_period_s),
     )
 
 
@@ -587,7 +590,9 @@ class EdgeDaemon:
             return
         self._switch_logs += 1
         why = ""
-        if switch.new is Mode.FALLBACK:
+        if switch.new is Mode.GUARD:
+            why = " (safety guard: the ball could not be stopped before an end)"
+        elif switch.new is Mode.FALLBACK:
             source = result.choice.source
             why = " (sequence exhausted)" if source is Source.EXHAUSTED else " (cloud silent)"
             if switch.old is Mode.HOLD:
@@ -648,6 +653,8 @@ class EdgeDaemon:
                 "controls_ignored": counters.controls_ignored,
                 "fallback_entries": counters.fallback_entries,
                 "fallback_ticks": counters.fallback_ticks,
+                "guard_entries": counters.guard_entries,
+                "guard_ticks": counters.guard_ticks,
                 "rejects": counters.rejects,
                 "drops": {r.value: n for r, n in counters.drops.items() if n},
             }

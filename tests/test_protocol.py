@@ -65,7 +65,7 @@ KEY_ID = 7
 # --- the specification, as docs/protocol.md states it ---------------------------------
 
 HEADER = struct.Struct("!2sBBBBIQH")
-VERSION = 2
+VERSION = 3
 PAYLOAD_LEN: dict[type, int] = {
     Hello: 42,
     BindReply: 36,
@@ -538,11 +538,11 @@ CRAFTED: dict[str, tuple[MsgType, bytes, DropReason]] = {
     "control-horizon-above-max": (MsgType.CONTROL, control_payload((1.0,), n=MAX_HORIZON + 1), OOR),
     "control-horizon-65535": (MsgType.CONTROL, control_payload((1.0,), n=0xFFFF), OOR),
     "control-horizon-not-length": (MsgType.CONTROL, control_payload((1.0, 2.0), n=1), BAD_LENGTH),
-    "control-mode": (MsgType.CONTROL, control_payload((1.0,), mode=4), OOR),
+    "control-mode": (MsgType.CONTROL, control_payload((1.0,), mode=5), OOR),
     "control-late": (MsgType.CONTROL, control_payload((1.0,), late=2), OOR),
     "sample-u-nan": (MsgType.SAMPLE, sample_payload(u=NAN), OOR),
     "sample-y-inf": (MsgType.SAMPLE, sample_payload(y=-INF), OOR),
-    "sample-mode": (MsgType.SAMPLE, sample_payload(mode=4), OOR),
+    "sample-mode": (MsgType.SAMPLE, sample_payload(mode=5), OOR),
     "sample-source": (MsgType.SAMPLE, sample_payload(source=4), OOR),
     "sample-answered-k-minus-2": (MsgType.SAMPLE, sample_payload(answered=-2), OOR),
     "sample-answered-k-i64-min": (MsgType.SAMPLE, sample_payload(answered=-(2**63)), OOR),

@@ -396,6 +396,46 @@ def test_a_version_1_edge_is_a_counted_bad_version_drop_at_the_cloud() -> None:
     assert [c.control.k for c in of(link.edge_events, ControlReceived)] == [3]
 
 
+# --- a peer still speaking version 2 (before Mode.GUARD) ---------------------------------
+
+V2_CONTROL_HEAD = struct.Struct("!QQQQBBHd")
+
+
+def seal_v2(msg_type: MsgType, direction: Direction, payload: bytes, counter: int) -> bytes:
+    """A version 2 datagram: today's layouts under the older version byte."""
+    header = V1_HEADER.pack(b"DP", 2, msg_type, direction, 0, KEY_ID, counter, len(payload))
+    return header + payload + hmac.new(KEY, header + payload, "sha256").digest()[:16]
+
+
+def test_a_version_2_cloud_is_a_counted_bad_version_drop_at_the_edge() -> None:
+    link = bound_link()
+    current = downlink_control(link)
+    sample = make_sample(1, 0.02)
+    head = V2_CONTROL_HEAD.pack(sample.k, sample.t_send_ns, 1, 2, Mode.PID, 0, 10, 0.2)
+    old = seal_v2(MsgType.CONTROL, Direction.DOWN, head + struct.pack("!10d", *(0.5,) * 10), 2**63)
+    assert link.edge.receive(old, CLOUD, 0.03) == [Dropped(DropReason.BAD_VERSION)]
+    assert link.edge.drops[DropReason.BAD_VERSION] == 1
+    [event] = link.edge.receive(current, CLOUD, 0.03)
+    assert isinstance(event, ControlReceived) and event.control.k == 1
+
+
+def test_a_version_2_edge_is_a_counted_bad_version_drop_at_the_cloud() -> None:
+    link = bound_link()
+    cloud, bound = link.cloud, link.nat.mapped
+    top = (EDGE_EPOCH + 1) << 32
+    s = make_sample(1, 0.02)
+    # A version 2 edge's sample in a mode both versions know: only the version byte differs.
+    payload = V1_SAMPLE.pack(s.k, s.t_send_ns, s.u, s.y, -1, -1, 0, 0, -1, s.mode, s.source, -1)
+    datagram = seal_v2(MsgType.SAMPLE, Direction.UP, payload, top + 1)
+    assert cloud.receive(datagram, bound, 0.05) == [
+        CloudDropped(DropReason.BAD_VERSION, bound, KEY_ID)
+    ]
+    assert cloud.drops[DropReason.BAD_VERSION] == 1
+    assert sum(cloud.drops.values()) == 1
+    link.tick(3, 0.06)
+    assert [c.control.k for c in of(link.edge_events, ControlReceived)] == [3]
+
+
 # --- restarts and goodbyes -------------------------------------------------------------
 
 
