@@ -10,7 +10,10 @@ delay. What the sequence holds is a function of the sample (:data:`Answer`):
   the drive receives names the element the edge applied;
 * the command line runs a PID with the edge's fallback gains on each sample
   and answers with its output held over the horizon (mode PID, as the cloud's
-  bootstrap), so a board on the bench is controlled through the network.
+  bootstrap), so a board on the bench is controlled through the network;
+* ``--wrong`` makes it a deliberately wrong cloud (:func:`wrong_answer`: the
+  PID's sign flipped, or the actuator limit held), to prove the edge's safety
+  guard on the bench: the ball must never reach an end.
 
 It computes no DDPC: that is ``cloud_pool``, which needs numpy.
 """
@@ -183,6 +186,39 @@ class PidAnswer:
         return (self._pid.update(self._reference, sample.y, ticks * self._ts),) * self._horizon
 
 
+#: The deliberately wrong clouds of :func:`wrong_answer`.
+WRONG_KINDS = ("sign-flip", "saturate-high", "saturate-low")
+
+
+def wrong_answer(kind: str, pid: PidAnswer, u_min: float, u_max: float, horizon: int) -> Answer:
+    """A cloud that would run the ball into an end, for testing the edge's guard.
+
+    Parameters
+    ----------
+    kind
+        ``"sign-flip"``: the PID's output negated (positive feedback);
+        ``"saturate-high"`` / ``"saturate-low"``: ``u_max`` / ``u_min`` throughout.
+    pid
+        The correct answer whose sign is flipped.
+    u_min, u_max
+        The actuator's limits.
+    horizon
+        Length of each answer.
+
+    Raises
+    ------
+    ValueError
+        ``kind`` is not one of :data:`WRONG_KINDS`.
+    """
+    if kind == "sign-flip":
+        return lambda sample: tuple(-u for u in pid(sample))
+    if kind == "saturate-high":
+        return lambda sample: (u_max,) * horizon
+    if kind == "saturate-low":
+        return lambda sample: (u_min,) * horizon
+    raise ValueError(f"wrong cloud must be one of {', '.join(WRONG_KINDS)}, got {kind!r}")
+
+
 async def _serve(host: str, port: int, cloud: FakeCloud) -> None:
     loop = asyncio.get_running_loop()
     transport, _ = await loop.create_datagram_endpoint(lambda: cloud, local_addr=(host, port))
@@ -213,6 +249,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, required=True, help="the edge's TOML file")
     parser.add_argument("--listen", default="127.0.0.1", help="address to listen on")
     parser.add_argument("--delay-ms", type=float, default=0.0, help="delay added to each answer")
+    parser.add_argument(
+        "--wrong",
+        choices=WRONG_KINDS,
+        help="answer deliberately wrong, to test the edge's safety guard: the PID's sign "
+        "flipped, or the actuator's upper or lower limit held (mode DDPC)",
+    )
     args = parser.parse_args(argv)
     try:
         config = load_edge_config(args.config)
@@ -227,11 +269,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         HORIZON_N,
     )
     keys = {config.key_id: (config.node_id, config.key_file.secret)}
+    mode = Mode.PID
+    served: Answer = answer
+    if args.wrong is not None:
+        served = wrong_answer(args.wrong, answer, limits.u_min, limits.u_max, HORIZON_N)
+        mode = Mode.DDPC
     cloud = FakeCloud(
         keys,
-        answer,
+        served,
         delay_s=args.delay_ms / 1000,
-        mode=Mode.PID,
+        mode=mode,
         reference=config.fallback.reference_m,
     )
     asyncio.run(_serve(args.listen, config.cloud.port, cloud))

@@ -28,7 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import pytest
@@ -36,7 +36,8 @@ import pytest
 from common.protocol import Mode, Sample, Source
 from edge_daemon.daemon import StartupError, counter_epoch
 from edge_daemon.drive_protocol import SEQ_MODULUS, Ping, Report, Safe, Status
-from edge_daemon.fake_cloud import FakeCloud
+from common.pid import Pid, PidParams
+from edge_daemon.fake_cloud import WRONG_KINDS, FakeCloud, PidAnswer, wrong_answer
 from edge_daemon.sampling import STALE_LIMIT_TICKS, DriveSampler, Histogram, ReadingKind
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,8 +86,11 @@ class Rig:
         daemon_args: tuple[str, ...] = (),
         python_flags: tuple[str, ...] = (),
         watchdog_usec: int | None = None,
+        cloud_answer: Callable[[Sample], Sequence[float]] = answer,
+        drive_args: tuple[str, ...] = (),
     ) -> None:
         self.tmp = tmp
+        self._drive_args = drive_args
         self._serial = serial
         self._compensator = compensator
         self._daemon_args = daemon_args
@@ -100,7 +104,7 @@ class Rig:
         self.notes: list[tuple[float, str]] = []
         self.cloud = FakeCloud(
             {1: (1, KEY)},
-            answer,
+            cloud_answer,
             delay_s=CLOUD_DELAY_S,
             horizon=HORIZON,
             on_sample=self._sample,
@@ -148,7 +152,7 @@ class Rig:
         link = self.tmp / "tty"
         self.drive = await asyncio.create_subprocess_exec(
             *(sys.executable, "-m", "edge_daemon.fake_drive", "--link", str(link)),
-            *("--log-commands", str(self.csv), "--seed", "1"),
+            *("--log-commands", str(self.csv), "--seed", "1", *self._drive_args),
             cwd=REPO,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
@@ -423,6 +427,56 @@ def test_cloud_silence_falls_back_within_the_limit_and_returns(tmp_path: Path) -
         # Back under cloud control, element by element again.
         assert r.cloud_samples(resumed)
         assert_prescribed_elements(r.samples, commands_by_tick(rows))
+
+    asyncio.run(scenario())
+
+
+# --- acceptance: a deliberately wrong cloud ------------------------------------------------
+
+NOISY_PLANT = """
+kind = "ball_beam"
+noise_std = 0.001
+quantisation = 0.0005
+seed = 3
+initial_position = 0.15
+"""
+
+
+@pytest.mark.parametrize("kind", WRONG_KINDS)
+def test_a_wrong_cloud_is_overridden_by_the_guard_and_no_end_is_reached(
+    tmp_path: Path, kind: str
+) -> None:
+    """The real daemon, the fake drive with a 1 mm sensor, a cloud answering wrong over UDP."""
+
+    async def scenario() -> None:
+        plant = tmp_path / "plant.toml"
+        plant.write_text(NOISY_PLANT)
+        pid = PidAnswer(Pid(PidParams(u_min=-0.7, u_max=0.7)), 0.2, TS, HORIZON)
+        wrong = wrong_answer(kind, pid, -0.7, 0.7, HORIZON)
+        rig = Rig(tmp_path, cloud_answer=wrong, drive_args=("--plant-config", str(plant)))
+        async with rig as r:
+
+            def entries() -> int:
+                modes = [s.mode for s in sorted(r.samples, key=lambda s: s.k)]
+                return sum(
+                    a is not Mode.GUARD and b is Mode.GUARD
+                    for a, b in itertools.pairwise(modes)
+                )
+
+            # Three times the cloud runs the ball at an end and the guard takes it back.
+            await r.until(lambda: entries() >= 3, "three guard entries")
+            await r.until(lambda: r.noted("STATUS=GUARD"), "a GUARD status line")
+            assert (await r.stop_daemon())[0] == 0
+            await r.finish_drive()
+
+        stats = r.stats()
+        drive = stats["drive"]
+        assert isinstance(drive, dict) and drive["end_stop_reports"] == 0
+        edge = stats["edge"]
+        assert isinstance(edge, dict) and edge["guard_entries"] >= 3 and edge["guard_ticks"] > 0
+        # The cloud was in charge between the guard's holds, and the sensor never read an end.
+        assert any(s.mode is Mode.DDPC and s.source in CLOUD_CONTROL for s in r.samples)
+        assert all(0.0 < s.y < 0.4 for s in r.samples)
 
     asyncio.run(scenario())
 
