@@ -117,6 +117,8 @@ class NodeStats:
     compute_ns: int | None = None  # last worker compute share
     collected: int = 0  # samples in the worker's DDPC window
     switches: int = 0
+    guard_entries: int = 0  # the edge's safety guard overrode the cloud (docs/edge.md)
+    guard_ticks: int = 0  # samples the edge sent in mode GUARD
     restores: int = 0
     gaps_filled: int = 0
     gap_restarts: int = 0  # long gaps that restarted the bootstrap
@@ -464,6 +466,9 @@ class FrontCore:
         st.last_sample_ns = now_ns
         st.edge_delay_us = s.delay_us
         st.edge_losses = s.losses
+        if (s.mode is Mode.GUARD) != (st.edge_mode is Mode.GUARD):
+            self._guard_switch(node, s, now_ns)
+        st.guard_ticks += s.mode is Mode.GUARD
         st.edge_mode = s.mode
         st.edge_y = s.y
         if self.tap is not None:
@@ -477,6 +482,22 @@ class FrontCore:
         if not self.outboxes[worker].sample(ev.node_id, pack_sample(record)):
             st.dropped += 1
         self._dirty.add(worker)
+
+    def _guard_switch(self, node: NodeState, s: Sample, now_ns: int) -> None:
+        """The edge's guard took the plant from the cloud's sequences, or gave it back."""
+        st = node.stats
+        if s.mode is Mode.GUARD:
+            st.guard_entries += 1
+            reason = "edge safety guard: the ball could not be stopped under the cloud's sequence"
+            if st.guard_entries <= 5 or st.guard_entries % 100 == 0:
+                log.warning("node %d: edge guard took over at k=%d (%s before; #%d)",
+                            node.node_id, s.k, st.edge_mode.name, st.guard_entries)  # fmt: skip
+        else:
+            reason = "edge safety guard handed back"
+        if self.telemetry is not None:
+            self.telemetry.submit(
+                ModeSwitch(node.node_id, s.k, now_ns, st.edge_mode, s.mode, reason)
+            )
 
     def on_worker_batch(self, worker: int, raw: bytes, now_ns: int) -> list[Datagram]:
         """A batch from a worker; the CONTROL datagrams to send.
@@ -758,6 +779,8 @@ class FrontCore:
             if st.last_sample_ns is None
             else round((now_ns - st.last_sample_ns) / 1e9, 3),
             "switches": st.switches,
+            "guard_entries": st.guard_entries,
+            "guard_ticks": st.guard_ticks,
             "restores": st.restores,
             "gaps_filled": st.gaps_filled,
             "gap_restarts": st.gap_restarts,

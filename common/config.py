@@ -698,7 +698,8 @@ class GuardConfig:
     position_noise_m: float = field(
         default=defaults.GUARD_POSITION_NOISE_M,
         metadata=_meta(
-            _Float(0.0, 1.0), "Standard deviation of the position sensor, quantisation included (m)."
+            _Float(0.0, 1.0),
+            "Standard deviation of the position sensor, quantisation included (m).",
         ),
     )
     window: int = field(
@@ -708,7 +709,8 @@ class GuardConfig:
     hold_s: float = field(
         default=defaults.GUARD_HOLD_S,
         metadata=_meta(
-            _Float(0.0, 600.0), "Least time the local PID keeps the plant after the last unsafe tick (s)."
+            _Float(0.0, 600.0),
+            "Least time the local PID keeps the plant after the last unsafe tick (s).",
         ),
     )
 

@@ -214,7 +214,7 @@ class SafetyGuard:
         samples = self._samples
         n = len(samples)
         sigma = self.params.position_noise_m
-        if n < samples.maxlen:  # type: ignore[operator]
+        if n < self.params.window:
             _, y = samples[-1]
             return y, 0.0, sigma, 0.0, 0.0
         t_mean = sum(s[0] for s in samples) / n
@@ -223,7 +223,13 @@ class SafetyGuard:
         sxy = sum((s[0] - t_mean) * (s[1] - y_mean) for s in samples)
         ts = self._ts
         velocity = sxy / sxx / ts
-        return y_mean, velocity, sigma / math.sqrt(n), sigma / math.sqrt(sxx) / ts, (k - t_mean) * ts
+        return (
+            y_mean,
+            velocity,
+            sigma / math.sqrt(n),
+            sigma / math.sqrt(sxx) / ts,
+            (k - t_mean) * ts,
+        )
 
     def _clearance(self, p: float, v: float, sp: float, sv: float, age: float) -> float:
         prm = self.params
@@ -254,8 +260,10 @@ class SafetyGuard:
             if not self._engaged:
                 self._engaged = entered = True
                 self.entries += 1
-        elif self._engaged and k - self._since >= self._hold_ticks and (
-            clearance >= prm.release_margin_m
+        elif (
+            self._engaged
+            and k - self._since >= self._hold_ticks
+            and (clearance >= prm.release_margin_m)
         ):
             self._engaged = False
             released = True

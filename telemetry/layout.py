@@ -26,7 +26,7 @@ entity              instances (units)                                       rows
 ``losses``          cumulative ticks without a fresh sequence               first sample, changes
 ``skipped``         1 where the pool skipped the sample                     skipped samples
 ``late``            1 where the answer came too late                        late samples
-``mode``            state lane: PID / DDPC / FALLBACK / HOLD                first sample, changes
+``mode``            state lane: PID / DDPC / FALLBACK / HOLD / GUARD        first sample, changes
 ``source``          state lane: FRESH / CONTINUED / EXHAUSTED / NONE        first sample, changes
 ``events``          text: mode switches by the pool                         each switch
 ``bind``            text: created / renewed / moved / expired (time only)   each bind event

@@ -1209,7 +1209,9 @@ class TelemetrySink:
         texts = [
             f"{e.old.name} → {e.new.name}" + (f": {e.reason}" if e.reason else "") for e in events
         ]
-        return rows.texts(layout.node_path(node, layout.EVENTS), texts, ["INFO"] * len(events))
+        # The edge's guard overriding the cloud is a warning: the cloud's sequence was unsafe.
+        levels = ["WARN" if e.new is Mode.GUARD else "INFO" for e in events]
+        return rows.texts(layout.node_path(node, layout.EVENTS), texts, levels)
 
     def _bind_chunks(self, node: int, events: list[BindEvent]) -> list[Chunk]:
         rows = _Rows.one_group(self._time(np.array([e.t_ns for e in events], dtype=np.int64)))

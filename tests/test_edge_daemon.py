@@ -33,10 +33,10 @@ from pathlib import Path
 
 import pytest
 
+from common.pid import Pid, PidParams
 from common.protocol import Mode, Sample, Source
 from edge_daemon.daemon import StartupError, counter_epoch
 from edge_daemon.drive_protocol import SEQ_MODULUS, Ping, Report, Safe, Status
-from common.pid import Pid, PidParams
 from edge_daemon.fake_cloud import WRONG_KINDS, FakeCloud, PidAnswer, wrong_answer
 from edge_daemon.sampling import STALE_LIMIT_TICKS, DriveSampler, Histogram, ReadingKind
 
@@ -459,8 +459,7 @@ def test_a_wrong_cloud_is_overridden_by_the_guard_and_no_end_is_reached(
             def entries() -> int:
                 modes = [s.mode for s in sorted(r.samples, key=lambda s: s.k)]
                 return sum(
-                    a is not Mode.GUARD and b is Mode.GUARD
-                    for a, b in itertools.pairwise(modes)
+                    a is not Mode.GUARD and b is Mode.GUARD for a, b in itertools.pairwise(modes)
                 )
 
             # Three times the cloud runs the ball at an end and the guard takes it back.

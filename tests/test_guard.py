@@ -7,14 +7,11 @@ deliberately wrong cloud; without the guard the same runs hit an end.
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
 
 import pytest
-
-from common.guard import CONFIDENCE_Z, GuardParams, SafetyGuard, stopping_distance
-from common.pid import Pid, PidParams
-from common.protocol import Mode
 from wrong_cloud import (
     LIMIT,
     REFERENCE,
@@ -24,6 +21,10 @@ from wrong_cloud import (
     saturated,
     sign_flipped,
 )
+
+from common.guard import CONFIDENCE_Z, GuardParams, SafetyGuard, stopping_distance
+from common.pid import Pid, PidParams
+from common.protocol import Mode
 
 NOISELESS = GuardParams(position_noise_m=0.0)
 
@@ -153,7 +154,7 @@ def test_noisy_position_near_the_boundary_does_not_chatter() -> None:
     )
     ys = [0.0005 * round((edge + rng.gauss(0.0, 0.001)) / 0.0005) for _ in range(3000)]
     engaged = feed(guard, ys)
-    switches = sum(a != b for a, b in zip(engaged, engaged[1:], strict=False))
+    switches = sum(a != b for a, b in itertools.pairwise(engaged))
     assert any(engaged)
     assert switches <= 2  # trips, then stays: the release margin is far away
     assert guard.entries == 1

@@ -420,3 +420,19 @@ def test_telemetry_records_carry_the_fourth_stamp_from_the_next_sample() -> None
     assert rec.compute_ns == 50 and rec.u_f == (0.1,)
     tap.answer(7, 4, None, compute_ns=10)  # nothing could be sent: recorded at once
     assert sink.records[-1].k == 4 and sink.records[-1].t_cloud_send_ns is None  # type: ignore[attr-defined]
+
+
+def test_guard_samples_are_counted_per_node_in_the_status(tmp_path: Path) -> None:
+    """The edge's SAMPLE in mode GUARD: one entry per take-over, every such sample a tick."""
+    rig = Rig(tmp_path, [1])
+    rig.edge(1)
+    rig.cycle()
+    modes = [Mode.PID] * 3 + [Mode.GUARD] * 4 + [Mode.DDPC] * 2 + [Mode.GUARD] * 2 + [Mode.DDPC]
+    for k, mode in enumerate(modes):
+        s = Sample(k, rig.now, 0.0, 0.39, -1, -1, 0, 0, -1, mode, Source.NONE)
+        rig.up(1, [rig.edges[1].sample(s, rig.now / 1e9)])
+        rig.cycle()
+        rig.now += 20 * MS - MS
+    st = rig.front.node_status(rig.front.nodes[1], rig.now)
+    assert st["guard_entries"] == 2 and st["guard_ticks"] == 6
+    assert st["samples"] == len(modes) and st["edge_mode"] == "DDPC"

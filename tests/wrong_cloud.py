@@ -32,6 +32,9 @@ HORIZON = 20
 LIMIT = math.radians(45.0)
 REFERENCE = 0.2
 
+#: The guard as edge.toml's defaults make it.
+DEFAULT_GUARD = GuardParams()
+
 #: The values of the cloud's sequence answering a sample.
 WrongAnswer = Callable[[Sample], Sequence[float]]
 
@@ -86,7 +89,7 @@ def run_wrong_cloud(
     quantisation: float = 0.0,
     seed: int = 0,
     ticks: int = 1500,
-    guard: GuardParams | None = GuardParams(),
+    guard: GuardParams | None = DEFAULT_GUARD,
     servo_rate: float = 10.0,
 ) -> Run:
     """``ticks`` ticks of the ball-beam under ``answer``; ``guard=None`` runs without one."""
