@@ -62,7 +62,8 @@ from scipy.linalg import lapack
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cloud_pool.ddpc import BatchedDdpc, DdpcController
+from cloud_pool.ddpc.batched import BatchedDdpc
+from cloud_pool.ddpc.controller import DdpcController
 from cloud_pool.lti import closed_loop_data, random_stable_lti
 
 SIZES = ((10, 100), (20, 200), (30, 400), (50, 500))

@@ -8,7 +8,7 @@ PID is not tracked sample by sample while DDPC runs (that would cost every node 
 step); when DDPC hands back (``set_mode`` PID, a numerical failure) the PID takes over
 from the input applied last. Otherwise what differs is the arithmetic's layout: the DDPC
 data of every node sharing ``(N, j, lambda, mu)`` live in one
-:class:`~cloud_pool.ddpc.BatchedDdpc`, so a worker pushes the samples of all due nodes in
+:class:`~cloud_pool.ddpc.batched.BatchedDdpc`, so a worker pushes the samples of all due nodes in
 one vectorised call and computes all their DDPC sequences in another, instead of paying
 ~100 µs of per-call overhead per node.
 
@@ -50,7 +50,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from cloud_pool.ddpc import BatchedDdpc, control_law
+from cloud_pool.ddpc.batched import BatchedDdpc
+from cloud_pool.ddpc.control import control_law
 from cloud_pool.ipc import (
     Configure,
     Event,
@@ -136,7 +137,7 @@ class _Node:
                 params.pid_kp,
                 params.pid_ki,
                 params.pid_kd,
-                params.pid_filter_n,
+                params.pid_derivative_filter_n,
                 params.u_min,
                 params.u_max,
             )
@@ -526,7 +527,7 @@ class Fleet:
                 lw @ w_p,
                 np.full(p.horizon, node.reference),
                 lam=p.lam,
-                increment_weight=p.increment_penalty,
+                increment_penalty=p.increment_penalty,
                 u_last=[rec.u],
                 committed=np.array(committed)[:, None] if committed else None,
             )[:, 0]
@@ -687,7 +688,7 @@ class Fleet:
                 params.horizon,
                 params.columns,
                 lam=params.lam,
-                increment_weight=params.increment_penalty,
+                increment_penalty=params.increment_penalty,
                 ridge=POLICY.ridge,
             )
             block = _Block(ddpc, list(range(size - 1, -1, -1)))

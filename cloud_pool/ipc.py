@@ -118,7 +118,7 @@ class NodeParams:
     pid_kp: float
     pid_ki: float
     pid_kd: float
-    pid_filter_n: float
+    pid_derivative_filter_n: float
     u_min: float
     u_max: float
     reference: float
@@ -139,7 +139,7 @@ class NodeParams:
             pid_kp=node.pid_kp,
             pid_ki=node.pid_ki,
             pid_kd=node.pid_kd,
-            pid_filter_n=node.pid_derivative_filter_n,
+            pid_derivative_filter_n=node.pid_derivative_filter_n,
             u_min=node.u_min_rad,
             u_max=node.u_max_rad,
             reference=node.reference_m,
@@ -164,7 +164,7 @@ class NodeParams:
             self.pid_kp,
             self.pid_ki,
             self.pid_kd,
-            self.pid_filter_n,
+            self.pid_derivative_filter_n,
             self.u_min,
             self.u_max,
             self.reference,

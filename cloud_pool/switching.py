@@ -14,7 +14,7 @@ Phases
    PRBS dither is added so the closed-loop data are persistently exciting: a PID's next
    input is otherwise nearly a function of the past data, which leaves ``Lu`` undetermined.
 2. **Excitation check.** Once the window is full, the DDPC helper's
-   :meth:`~cloud_pool.ddpc.DdpcController.excitation` is consulted (then every
+   :meth:`~cloud_pool.ddpc.controller.DdpcController.excitation` is consulted (then every
    ``recheck_every`` samples while it fails). If it is insufficient the controller stays on
    PID and reports :class:`ExcitationInsufficient` instead of switching blindly.
 3. **Transfer.** The switch is bumpless by a short linear blend: over ``blend_samples``
@@ -56,11 +56,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cloud_pool.ddpc import (
-    DdpcController,
-    ExcitationReport,
-)
-from cloud_pool.hankel import FloatArray, IndexArray
+from cloud_pool.ddpc.controller import DdpcController
+from cloud_pool.ddpc.excitation import ExcitationReport
+from cloud_pool.ddpc.window import FloatArray, IndexArray
 from common.defaults import (
     DDPC_MIN_INNOVATION,
     DDPC_RIDGE,
@@ -141,11 +139,11 @@ class SwitchingParams:
 
     Attributes
     ----------
-    n_block_rows, n_columns : int
+    horizon, columns : int
         DDPC horizon ``N`` and Hankel columns ``j``.
     lam : float
         Input weight ``lambda`` of eq. (16) (SI units of ``u`` and ``y``).
-    increment_weight : float
+    increment_penalty : float
         DDPC's input-increment weight ``mu`` (0: the paper's cost).
     ridge : float
         DDPC's relative ridge (:mod:`cloud_pool.ddpc`).
@@ -162,7 +160,7 @@ class SwitchingParams:
         Ticks over which the input moves from the PID's to DDPC's at a switch (0: at once).
     min_innovation : float
         Least excitation of ``Uf`` beyond ``Wp`` accepted to switch (see
-        :class:`~cloud_pool.ddpc.ExcitationReport`).
+        :class:`~cloud_pool.ddpc.excitation.ExcitationReport`).
     recheck_every : int
         Samples between excitation checks while they fail (each costs a few SVDs).
     max_gap : int
@@ -176,10 +174,10 @@ class SwitchingParams:
         On a value out of range.
     """
 
-    n_block_rows: int = HORIZON_N
-    n_columns: int = WINDOW_J
+    horizon: int = HORIZON_N
+    columns: int = WINDOW_J
     lam: float = LAMBDA
-    increment_weight: float = 0.0
+    increment_penalty: float = 0.0
     ridge: float = DDPC_RIDGE
     pid: tuple[PidParams, ...] = field(default_factory=lambda: (PidParams(),))
     sample_period: float = SAMPLE_PERIOD_S
@@ -195,7 +193,7 @@ class SwitchingParams:
     def __post_init__(self) -> None:
         if not self.pid:
             raise ValueError("pid needs one PidParams per input")
-        for name in ("n_block_rows", "n_columns", "recheck_every"):
+        for name in ("horizon", "columns", "recheck_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         for name in ("blend_samples", "max_gap", "dither_seed"):
@@ -369,12 +367,12 @@ class SwitchingController:
     def _restart(self) -> None:
         p = self._p
         self._ddpc = DdpcController(
-            p.n_block_rows,
-            p.n_columns,
+            p.horizon,
+            p.columns,
             self._m,
             self._n_y,
             lam=p.lam,
-            increment_weight=p.increment_weight,
+            increment_penalty=p.increment_penalty,
             ridge=p.ridge,
         )
         self._pids = [Pid(params) for params in p.pid]
@@ -411,7 +409,7 @@ class SwitchingController:
         remaining = self._p.blend_samples - self._blend_done if self._blending else 0
         return ControllerStatus(
             mode=self._mode,
-            samples=window.n_samples,
+            samples=window.n_samples(),
             needed=window.capacity,
             blend_remaining=remaining,
             auto_switch=self._auto,
@@ -475,8 +473,8 @@ class SwitchingController:
         if self._mode is Mode.DDPC:
             return None
         window = self._ddpc.window
-        if not window.ready:
-            return SwitchRefused(window.n_samples, window.capacity)
+        if not window.is_ready():
+            return SwitchRefused(window.n_samples(), window.capacity)
         report = self._check()
         if not report.sufficient:
             return ExcitationInsufficient(stamp, report)
@@ -532,7 +530,7 @@ class SwitchingController:
         self._last_y = yy
 
         due = self._mode is Mode.PID and self._auto and k >= self._next_check
-        if due and self._ddpc.window.ready:
+        if due and self._ddpc.ready:
             report = self._check()
             if report.sufficient:
                 self._enter_ddpc()
@@ -568,7 +566,7 @@ class SwitchingController:
 
     def _dither(self, k: int, amplitude: float) -> FloatArray:
         """``(N, m)`` PRBS for ticks ``k+1 .. k+N``."""
-        n, seed = self._p.n_block_rows, self._p.dither_seed
+        n, seed = self._p.horizon, self._p.dither_seed
         signs: FloatArray = np.array(
             [[prbs(k + 1 + i, seed, c) for c in range(self._m)] for i in range(n)]
         )
@@ -583,7 +581,7 @@ class SwitchingController:
         committed: Sequence[Sequence[float]] | None,
     ) -> FloatArray:
         p = self._p
-        n = p.n_block_rows
+        n = p.horizon
         if self._mode is Mode.PID:
             held = np.tile(self._pid_inputs(y, dt), (n, 1))
             dithered = held + self._dither(k, p.bootstrap_dither)

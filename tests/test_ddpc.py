@@ -6,12 +6,10 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from cloud_pool.ddpc import (
-    DdpcController,
-    check_excitation,
-    control_law,
-    reference_predictor,
-)
+from cloud_pool.ddpc.control import control_law
+from cloud_pool.ddpc.controller import DdpcController
+from cloud_pool.ddpc.excitation import check_excitation
+from cloud_pool.ddpc.predictor import reference_predictor
 from cloud_pool.lti import DiscreteLti, closed_loop_data, random_stable_lti
 from common.defaults import DDPC_RIDGE
 
@@ -124,7 +122,9 @@ def test_committed_rows_and_increment_penalty_match_bruteforce(d: int, mu: float
     r = rng.standard_normal(n * p)
     u_last = rng.standard_normal(m)
     committed = rng.standard_normal((d, m))
-    out = control_law(lu, b, r, m, lam=lam, increment_weight=mu, u_last=u_last, committed=committed)
+    out = control_law(
+        lu, b, r, m, lam=lam, increment_penalty=mu, u_last=u_last, committed=committed
+    )
     np.testing.assert_array_equal(out[:d], committed)
     fixed = committed.ravel()
 
@@ -148,7 +148,7 @@ def test_closed_loop_regulation_mimo_and_prediction_alignment() -> None:
     n, j = 10, 150
     rng = np.random.default_rng(5)
     plant = random_stable_lti(4, 2, 2, rng)
-    ctrl = DdpcController(n, j, 2, 2, lam=0.0, increment_weight=0.05)
+    ctrl = DdpcController(n, j, 2, 2, lam=0.0, increment_penalty=0.05)
     r = np.array([1.0, -0.5])
     x = np.zeros(4)
     u_next = np.zeros(2)
@@ -289,7 +289,7 @@ def test_excitation_report() -> None:
 
 
 def test_validation_errors() -> None:
-    with pytest.raises(ValueError, match="lam or increment_weight"):
+    with pytest.raises(ValueError, match="lam or increment_penalty"):
         DdpcController(lam=0.0)
     with pytest.raises(ValueError, match="ridge"):
         DdpcController(ridge=0.0)
@@ -301,7 +301,7 @@ def test_validation_errors() -> None:
         DdpcController(refresh_every=0)
     with pytest.raises(ValueError, match="lam must be finite"):
         DdpcController(lam=-1.0)
-    with pytest.raises(ValueError, match="n_block_rows"):
+    with pytest.raises(ValueError, match="horizon"):
         DdpcController(0)
     ctrl = DdpcController(3, 10, 2, 1)
     with pytest.raises(RuntimeError, match="needs 15 samples"):
@@ -324,7 +324,7 @@ def test_validation_errors() -> None:
     with pytest.raises(ValueError, match="u_last must be finite"):
         ctrl.compute(0.0, u_last=[0.0, np.nan])
     with pytest.raises(ValueError, match="u_last is required"):
-        control_law(np.eye(3), np.zeros(3), np.zeros(3), increment_weight=1.0)
+        control_law(np.eye(3), np.zeros(3), np.zeros(3), increment_penalty=1.0)
     with pytest.raises(ValueError, match="ridge must be finite"):
         reference_predictor(ctrl.window.hankel(), -1.0)
     out = ctrl.compute(np.ones((3, 1)), committed=np.ones((2, 2)))

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cloud_pool.ddpc import BatchedDdpc, DdpcController
+from cloud_pool.ddpc.batched import BatchedDdpc
+from cloud_pool.ddpc.controller import DdpcController
 from cloud_pool.lti import closed_loop_data, random_stable_lti
 
 
@@ -34,7 +35,7 @@ def test_batched_equals_per_plant_over_refreshes(m: int, p: int) -> None:
     n, j, n_plants, refresh = 6, 40, 5, 37
     steps = 2 * n + j - 1 + 300
     data = plant_data(n_plants, m, p, steps, seed=40 + m)
-    opts = {"lam": 0.2, "increment_weight": 0.1, "refresh_every": refresh}
+    opts = {"lam": 0.2, "increment_penalty": 0.1, "refresh_every": refresh}
     batch = BatchedDdpc(n_plants, n, j, m, p, **opts)  # type: ignore[arg-type]
     singles = [DdpcController(n, j, m, p, **opts) for _ in range(n_plants)]  # type: ignore[arg-type]
     r_prev = np.linspace(-1.0, 1.0, n_plants * n * p).reshape(n_plants, n, p)
@@ -66,7 +67,7 @@ def test_subsets_delays_and_u_last_per_plant() -> None:
     n, j, n_plants = 5, 30, 4
     L = 2 * n + j - 1
     data = plant_data(n_plants, 1, 1, L + 60, seed=7)
-    opts = {"increment_weight": 0.3}
+    opts = {"increment_penalty": 0.3}
     batch = BatchedDdpc(n_plants, n, j, **opts)  # type: ignore[arg-type]
     singles = [DdpcController(n, j, **opts) for _ in range(n_plants)]  # type: ignore[arg-type]
     # Plants join at different times: plant b starts receiving samples at step 5 b.
@@ -117,7 +118,9 @@ def test_validation_names_the_plants_and_changes_nothing() -> None:
         batch.push([1.0, 2.0], [0.0, np.inf], plants=[2, 0])
     h_ok = BatchedDdpc(3, 2, 5)
     h_ok.push([1.0, 2.0, 3.0], [0.0, 0.0, 0.0])
-    np.testing.assert_array_equal(batch._buf, h_ok._buf)  # nothing was written
+    for b in range(3):  # nothing was written
+        for got, want in zip(batch.window.samples(b), h_ok.window.samples(b), strict=True):
+            np.testing.assert_array_equal(got, want)
     with pytest.raises(ValueError, match="distinct"):
         batch.push([1.0, 1.0], [0.0, 0.0], plants=[1, 1])
     with pytest.raises(ValueError, match=r"in 0\.\.2"):
@@ -141,3 +144,21 @@ def test_validation_names_the_plants_and_changes_nothing() -> None:
         batch.compute(0.0, n_committed=[0, 0, 0])
     with pytest.raises(ValueError, match="u_last must be finite"):
         batch.compute(0.0, u_last=[0.0, np.nan, 0.0])
+
+
+def test_one_plant_batch_is_the_single_controller_bit_for_bit() -> None:
+    """Both controllers are built from one window, one predictor update and one control law."""
+    n, j = 4, 20
+    data = plant_data(1, 1, 1, 2 * n + j - 1 + 200, seed=3)[0]
+    opts = {"lam": 0.05, "increment_penalty": 0.02, "refresh_every": 30}
+    batch = BatchedDdpc(1, n, j, **opts)  # type: ignore[arg-type]
+    single = DdpcController(n, j, **opts)  # type: ignore[arg-type]
+    for k, (u, y) in enumerate(data):
+        batch.push([u], [y])
+        single.push(u, y)
+        if single.ready:
+            committed = np.full((1, k % 3, 1), 0.1)
+            got = batch.compute(0.2, committed=committed)[0]
+            assert got.tobytes() == single.compute(0.2, committed=committed[0]).tobytes()
+    for got, want in zip(batch.predictor(0), single.predictor(), strict=True):
+        assert got.tobytes() == want.tobytes()

@@ -70,8 +70,8 @@ def test_matches_switching_controller(ddpc_dither: float) -> None:
     oracles = {
         i: SwitchingController(
             SwitchingParams(
-                n_block_rows=PARAMS.horizon,
-                n_columns=PARAMS.columns,
+                horizon=PARAMS.horizon,
+                columns=PARAMS.columns,
                 lam=PARAMS.lam,
                 pid=(PidParams(9.0, 3.0, 7.5, 10.0, -0.8, 0.8),),
                 bootstrap_dither=params.dither,

@@ -39,8 +39,8 @@ BALL_PID = (PidParams(u_min=-LIMIT, u_max=LIMIT),)
 #: Tuned for the ball-beam, noise-free (see the module docstring of cloud_pool.switching and
 #: the report): a 0.4 s horizon, lambda in SI units (m, rad), a tiny relative ridge.
 NOISE_FREE = SwitchingParams(
-    n_block_rows=20,
-    n_columns=100,
+    horizon=20,
+    columns=100,
     lam=1e-4,
     ridge=1e-10,
     pid=BALL_PID,
@@ -50,8 +50,8 @@ NOISE_FREE = SwitchingParams(
 #: With sensor noise: longer window (averaging) and horizon, a larger lambda (less gain on
 #: the noise) and a larger dither (a better signal-to-noise ratio in the window).
 NOISY = SwitchingParams(
-    n_block_rows=30,
-    n_columns=500,
+    horizon=30,
+    columns=500,
     lam=1e-3,
     ridge=1e-8,
     pid=BALL_PID,
@@ -160,7 +160,7 @@ def test_prbs15_is_a_maximal_length_sequence() -> None:
     "kwargs",
     [
         {"pid": ()},
-        {"n_block_rows": 0},
+        {"horizon": 0},
         {"blend_samples": -1},
         {"bootstrap_dither": -0.1},
         {"ddpc_dither": math.nan},
@@ -183,7 +183,7 @@ def test_mimo_needs_one_pid_per_output() -> None:
 # --------------------------------------------------------------------------- bootstrap
 
 
-SMALL = SwitchingParams(n_block_rows=4, n_columns=20, lam=1e-3, pid=BALL_PID)
+SMALL = SwitchingParams(horizon=4, columns=20, lam=1e-3, pid=BALL_PID)
 
 
 def test_bootstrap_answers_with_the_pid_held_over_the_horizon() -> None:
@@ -240,7 +240,7 @@ def test_switches_automatically_once_the_window_is_full_and_exciting() -> None:
 
 
 def test_insufficient_excitation_is_reported_instead_of_switching() -> None:
-    params = SwitchingParams(n_block_rows=4, n_columns=20, lam=1e-3, pid=BALL_PID, recheck_every=5)
+    params = SwitchingParams(horizon=4, columns=20, lam=1e-3, pid=BALL_PID, recheck_every=5)
     controller = SwitchingController(params, reference=0.2)
     # Ball at rest at the reference, no dither: the PID's input is 0 throughout.
     reports = []
@@ -259,9 +259,7 @@ def test_insufficient_excitation_is_reported_instead_of_switching() -> None:
 
 
 def test_dither_makes_the_same_quiet_loop_exciting() -> None:
-    params = SwitchingParams(
-        n_block_rows=4, n_columns=20, lam=1e-3, pid=BALL_PID, bootstrap_dither=0.01
-    )
+    params = SwitchingParams(horizon=4, columns=20, lam=1e-3, pid=BALL_PID, bootstrap_dither=0.01)
     controller = SwitchingController(params, reference=0.2)
     ball = BallBeam(BallBeamParams(initial_position=0.2))
     trace = run_loop(controller, ball, 1.0)
@@ -334,8 +332,8 @@ def test_long_gaps_restart_the_bootstrap_bumplessly() -> None:
 
 def _largest_step_after_switch(blend: int) -> tuple[float, float]:
     params = SwitchingParams(
-        n_block_rows=20,
-        n_columns=100,
+        horizon=20,
+        columns=100,
         lam=1e-4,
         ridge=1e-10,
         pid=BALL_PID,
@@ -418,9 +416,7 @@ def test_figures_pid_alone_for_comparison() -> None:
 def test_papers_lambda_is_far_too_lazy_in_si_units() -> None:
     # lambda = 0.1 on rad^2 against m^2 errors: the optimum barely moves the beam, the
     # closed loop's slowest pole sits within 1e-4 of z = 1 and the ball drifts.
-    params = SwitchingParams(
-        n_block_rows=10, n_columns=100, lam=0.1, pid=BALL_PID, bootstrap_dither=0.01
-    )
+    params = SwitchingParams(horizon=10, columns=100, lam=0.1, pid=BALL_PID, bootstrap_dither=0.01)
     trace, _ = ball_run(params, BallBeamParams(initial_position=0.1), 15.0, 100.0, 0.2)
     y = trace.channel("y")
     assert trace.switch_k is not None
@@ -473,10 +469,10 @@ def test_figures_mimo_plant_reaches_both_references() -> None:
     # leave an offset (1-2 % at lambda = 1e-4); penalising increments only removes it.
     pid = (PidParams(kp=2.0, ki=4.0, kd=0.0, u_min=-20.0, u_max=20.0),) * 2
     params = SwitchingParams(
-        n_block_rows=15,
-        n_columns=150,
+        horizon=15,
+        columns=150,
         lam=0.0,
-        increment_weight=1e-3,
+        increment_penalty=1e-3,
         pid=pid,
         bootstrap_dither=0.05,
         ddpc_dither=0.01,

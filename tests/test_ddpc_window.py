@@ -1,4 +1,4 @@
-"""HankelWindow: capacity, ring-buffer wrap-around, Hankel layout of eq. (6), validation."""
+"""HankelWindow: capacity, ring-buffer wrap-around, Hankel layout of eq. (6), plants, validation."""
 
 from __future__ import annotations
 
@@ -7,15 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cloud_pool.hankel import HankelWindow, column_layout
+from cloud_pool.ddpc.window import HankelWindow, column_layout
 
 
-def naive_hankel(x: np.ndarray, first: int, n_block_rows: int, n_columns: int) -> np.ndarray:
+def naive_hankel(x: np.ndarray, first: int, horizon: int, columns: int) -> np.ndarray:
     """Block Hankel of x (T, width): block row i, column c is x[first + i + c] (eq. 6)."""
     width = x.shape[1]
-    out = np.empty((n_block_rows * width, n_columns))
-    for i in range(n_block_rows):
-        for c in range(n_columns):
+    out = np.empty((horizon * width, columns))
+    for i in range(horizon):
+        for c in range(columns):
             out[i * width : (i + 1) * width, c] = x[first + i + c]
     return out
 
@@ -37,13 +37,12 @@ def test_capacity_is_2n_plus_j_minus_1_and_ready_flips_exactly_there() -> None:
     assert win.capacity == 2 * 4 + 7 - 1
     for k in range(win.capacity - 1):
         win.push(float(k), -float(k))
-        assert not win.ready
+        assert not win.is_ready()
     win.push(1.0, 2.0)
-    assert win.ready
-    assert win.n_complete_columns == 7
+    assert win.is_ready()
+    assert win.n_complete_columns() == 7
     win.push(1.0, 2.0)
-    assert win.n_samples == win.capacity
-    assert win.n_pushed == win.capacity + 1
+    assert win.n_samples() == win.capacity
 
 
 @settings(max_examples=40, deadline=None)
@@ -73,8 +72,6 @@ def test_hankel_matches_naive_construction_after_wraparound(
     np.testing.assert_array_equal(h.yf[-p:, -1], y[-1])
     stacked = np.vstack((h.yp, h.up, h.uf, h.yf))
     np.testing.assert_array_equal(win.columns(), stacked)
-    for c in (0, j - 1):
-        np.testing.assert_array_equal(win.column(c), stacked[:, c])
     # w_p = [y(k-N+1..k); u(k-N+1..k)] stacked like Wp's rows.
     np.testing.assert_array_equal(win.past(), np.concatenate((y[-n:].ravel(), u[-n:].ravel())))
     su, sy = win.samples()
@@ -86,11 +83,9 @@ def test_hankel_matches_naive_construction_after_wraparound(
 def test_columns_grow_while_filling() -> None:
     n, j = 3, 5
     win, _, y = filled(n, j, 2, 1, 2 * n + 1)
-    assert win.n_complete_columns == 2
-    np.testing.assert_array_equal(win.columns()[:, 1], win.column(1))
-    np.testing.assert_array_equal(win.column(0)[: n * 1], y[:n].ravel())
-    with pytest.raises(IndexError):
-        win.column(2)
+    assert win.n_complete_columns() == 2
+    assert win.columns().shape == (2 * n * 3, 2)
+    np.testing.assert_array_equal(win.columns()[: n * 1, 0], y[:n].ravel())
     with pytest.raises(RuntimeError, match="samples the Hankel matrices need"):
         win.hankel()
 
@@ -119,7 +114,7 @@ def test_push_rejects_bad_samples_and_keeps_state(u: object, y: object, match: s
     win.push(1.0, 2.0)
     with pytest.raises(ValueError, match=match):
         win.push(u, y)  # type: ignore[arg-type]
-    assert win.n_samples == 1
+    assert win.n_samples() == 1
     np.testing.assert_array_equal(win.last_input(), [1.0])
 
 
@@ -138,3 +133,42 @@ def test_past_and_last_input_need_data() -> None:
     win.push(0.0, 0.0)
     with pytest.raises(RuntimeError, match="w_p needs 3 samples"):
         win.past()
+
+
+def test_plants_slide_independently_and_report_the_columns_that_move() -> None:
+    """B plants in one window: each plant's matrices are its own samples'; a slide returns the
+    leaving and entering columns of exactly the plants that were full (the Gram update's input)."""
+    n, j, b = 2, 3, 3
+    win = HankelWindow(n, j, 1, 1, n_plants=b)
+    singles = [HankelWindow(n, j, 1, 1) for _ in range(b)]
+    rng = np.random.default_rng(5)
+    for k in range(3 * win.capacity):
+        plants = np.array([0, 2] if k % 4 == 1 else [0, 1, 2], dtype=np.intp)
+        u, y = rng.standard_normal(plants.size), rng.standard_normal(plants.size)
+        was_full = win.ready[plants].copy()
+        before = {int(p): win.columns(int(p)) for p in plants[was_full]}
+        slide = win.push_rows(u, y, plants)
+        for i, p in enumerate(plants):
+            singles[p].push(u[i], y[i])
+        np.testing.assert_array_equal(slide.moved, plants[was_full])
+        for row, p in enumerate(slide.moved):
+            np.testing.assert_array_equal(slide.leaving[row], before[int(p)][:, 0])
+            np.testing.assert_array_equal(slide.entering[row], win.columns(int(p))[:, -1])
+        for p in range(b):
+            assert win.n_samples(p) == singles[p].n_samples()
+            if singles[p].is_ready():
+                np.testing.assert_array_equal(win.hankel(p).z, singles[p].hankel().z)
+                np.testing.assert_array_equal(win.past(p), singles[p].past())
+    win.reset(np.array([1], dtype=np.intp))
+    assert win.n_samples(1) == 0 and win.is_ready(0)
+
+
+@pytest.mark.parametrize(
+    ("plants", "match"),
+    [([0, 0], "distinct"), ([3], r"in 0\.\.2"), ([[0]], "1-D integer")],
+)
+def test_bad_plant_indices_are_refused(plants: object, match: str) -> None:
+    win = HankelWindow(2, 3, 1, 1, n_plants=3)
+    with pytest.raises(ValueError, match=match):
+        win.push_rows(np.zeros(1), np.zeros(1), plants)  # type: ignore[arg-type]
+    assert int(win.ready.sum()) == 0 and win.n_samples(0) == 0
