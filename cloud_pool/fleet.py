@@ -1,16 +1,16 @@
 """The controllers of one worker process: Algorithm 2 for many nodes, stepped in batches.
 
-Per node the policy is :class:`cloud_pool.switching.SwitchingController`'s (PID bootstrap
-with optional PRBS dither while the window fills, an excitation check, a bumpless blend
-into DDPC, an optional PRBS dither during DDPC, lost samples filled or the bootstrap
-restarted) and a test holds the two to the same sequences. One deliberate difference: the
-PID is not tracked sample by sample while DDPC runs (that would cost every node every
-step); when DDPC hands back (``set_mode`` PID, a numerical failure) the PID takes over
-from the input applied last. Otherwise what differs is the arithmetic's layout: the DDPC
-data of every node sharing ``(N, j, lambda, mu)`` live in one
-:class:`~cloud_pool.ddpc.batched.BatchedDdpc`, so a worker pushes the samples of all due nodes in
-one vectorised call and computes all their DDPC sequences in another, instead of paying
-~100 µs of per-call overhead per node.
+Per node, Algorithm 2's decisions (PID bootstrap while the window fills, the excitation
+check, the bumpless blend into DDPC, lost samples filled or the bootstrap restarted, resume)
+are its :class:`~cloud_pool.switching.SwitchPolicy`'s; the fleet holds the numerics and
+calls the policy (a test holds the fleet to an independent per-node implementation kept in
+``tests/switching_oracle.py``). The PID is not tracked sample by sample while DDPC runs
+(that would cost every node every step); when DDPC hands back (``set_mode`` PID, a
+numerical failure) the PID takes over from the input applied last. The DDPC data of every
+node sharing ``(N, j, lambda, mu, ridge)`` live in one
+:class:`~cloud_pool.ddpc.batched.BatchedDdpc`, so a worker pushes the samples of all due
+nodes in one vectorised call and computes all their DDPC sequences in another, instead of
+paying ~100 µs of per-call overhead per node.
 
 Two more things a pool needs that a single controller does not:
 
@@ -22,9 +22,10 @@ Two more things a pool needs that a single controller does not:
   the network, or its bind expired and it came back) cannot continue on its window: the
   samples on both sides of the gap are not one trajectory. A bootstrap would put it back
   on PID for ``2N + j`` samples. Instead, if it was in DDPC, the predictor ``(Lw, Lu)`` of
-  its last full window is kept while a fresh window fills: after ``N`` new samples (a new
-  past vector ``w_p``) the node is controlled by DDPC again on the kept predictor, and once
-  the window is full it continues on the live one. The PID bridging those ``N`` samples
+  its last full window is kept (:attr:`SwitchPolicy.kept <cloud_pool.switching.SwitchPolicy.kept>`)
+  while a fresh window fills: after ``N`` new samples (a new past vector ``w_p``) the node is
+  controlled by DDPC again on the kept predictor, and once the window is full it continues on
+  the live one. The PID bridging those ``N`` samples
   takes over with the plant's velocity across the gap
   (:func:`~cloud_pool.switching.take_over`), as the bootstrap PID does after a restart.
   ``silent_node_retention_s`` in the front bounds how long a silent node's data are kept
@@ -33,7 +34,7 @@ Two more things a pool needs that a single controller does not:
   front's copy after a worker crash, or after a parameter change that moves the node to
   another batch): the window is refilled and, if it is full and the node was in DDPC, the
   node resumes DDPC at once, without a new bootstrap or blend. Gaps in the history of up
-  to ``max_gap`` samples are interpolated linearly (the sequences sent then are gone with
+  to the node's ``max_gap`` samples are interpolated linearly (the sequences sent then are gone with
   the dead worker); a longer gap starts the window after it.
 
 The pool serves single-input single-output plants (:class:`common.config.NodeConfig`
@@ -60,20 +61,16 @@ from cloud_pool.ipc import (
     NodeParams,
     SampleRecord,
 )
-from cloud_pool.switching import SwitchingParams, prbs, prbs_rows, take_over
+from cloud_pool.switching import GapAction, SwitchParams, SwitchPolicy, prbs, prbs_rows, take_over
 from common.pid import Pid, PidParams
 from common.protocol import Mode
-
-#: The switching policy's constants (blend length, excitation threshold, re-check period,
-#: longest filled gap, ridge), as :class:`~cloud_pool.switching.SwitchingParams` defaults them.
-POLICY = SwitchingParams()
 
 #: Smallest batch of slots allocated at once (later nodes of the group fill it).
 MIN_BLOCK = 16
 
 _NOTHING: list[float] = []  # no committed inputs (shared: never mutated)
 
-GroupKey = tuple[int, int, float, float]  # N, j, lambda, mu
+GroupKey = tuple[int, int, float, float, float]  # N, j, lambda, mu, ridge
 
 
 class Answer(NamedTuple):
@@ -100,21 +97,16 @@ class _Node:
 
     __slots__ = (
         "answered_k",
-        "auto",
-        "blend_done",
-        "blending",
         "block",
         "count",
         "dt",
-        "frozen",
         "last_k",
         "last_u",
         "last_y",
-        "mode",
-        "next_check",
         "node_id",
         "params",
         "pid",
+        "policy",
         "recent",
         "reference",
         "sent",
@@ -131,7 +123,7 @@ class _Node:
         self.window = params.window
         self.dt = params.sample_period_ns / 1e9
         self.reference = params.reference
-        self.auto = params.auto_switch
+        self.policy = SwitchPolicy(node_id, SwitchParams.of(params), auto_switch=params.auto_switch)
         self.pid = Pid(
             PidParams(
                 params.pid_kp,
@@ -147,13 +139,9 @@ class _Node:
 
     def restart(self) -> None:
         """Empty window, PID mode (the caller resets the slot and the PID's state)."""
-        self.frozen: tuple[np.ndarray, np.ndarray] | None = None  # (Lw, Lu) while resuming
+        self.policy.restart()
         self.recent.clear()
-        self.mode = Mode.PID
-        self.blending = False
-        self.blend_done = 0
         self.count = 0
-        self.next_check = 0
         self.last_k: int | None = None
         self.last_u = 0.0
         self.last_y = 0.0
@@ -179,10 +167,12 @@ class _Node:
 
 def group_key(params: NodeParams) -> GroupKey:
     """Nodes with equal keys share one batch (``BatchedDdpc`` has one shape and one cost)."""
-    return (params.horizon, params.columns, params.lam, params.increment_penalty)
+    return (params.horizon, params.columns, params.lam, params.increment_penalty, params.ridge)
 
 
-def clean_history(rows: Sequence[HistoryRow], window: int) -> list[tuple[float, float]]:
+def clean_history(
+    rows: Sequence[HistoryRow], window: int, max_gap: int
+) -> list[tuple[float, float]]:
     """The ``(u, y)`` samples to load from a front's history.
 
     Sorted by ``k`` with duplicates removed; gaps of up to ``max_gap`` samples
@@ -200,7 +190,7 @@ def clean_history(rows: Sequence[HistoryRow], window: int) -> list[tuple[float, 
         row = by_k[k]
         if prev is not None:
             missing = k - prev.k - 1
-            if missing > POLICY.max_gap:
+            if missing > max_gap:
                 out.clear()
             else:
                 for i in range(1, missing + 1):
@@ -232,7 +222,7 @@ class Fleet:
 
     def mode(self, node_id: int) -> Mode:
         """The mode a node's next answer will be computed in (DDPC from the switch on)."""
-        return self._nodes[node_id].mode
+        return self._nodes[node_id].policy.mode
 
     def collected(self, node_id: int) -> int:
         """Samples in a node's window."""
@@ -254,7 +244,7 @@ class Fleet:
             for cmd, (block, slot) in zip(cmds, slots, strict=True):
                 node = _Node(cmd.node_id, cmd.params, block, slot)
                 self._nodes[cmd.node_id] = node
-                rows = clean_history(cmd.history, node.window)
+                rows = clean_history(cmd.history, node.window, node.policy.params.max_gap)
                 loads.append((node, rows, cmd))
         self._load([(node, rows) for node, rows, _ in loads])
         for node, rows, cmd in loads:
@@ -266,8 +256,8 @@ class Fleet:
             if rows:
                 node.last_u, node.last_y = rows[-1]
                 node.pid.track(node.last_u, node.reference, node.last_y)
-            if cmd.mode is Mode.DDPC and node.count == node.window:
-                node.mode = Mode.DDPC  # resume: the edge was in DDPC, no new blend
+            # The edge was in DDPC: resume it at once, no new blend.
+            node.policy.restore(cmd.mode, window_full=node.count == node.window)
             events.append(
                 Event(node.node_id, node.last_k, EventKind.RESTORED, self.mode(node.node_id),
                       float(len(rows)))
@@ -287,34 +277,24 @@ class Fleet:
         node = self._nodes.get(node_id)
         if node is None:
             return [self._unknown(node_id)]
-        k = -1 if node.last_k is None else node.last_k
+        k = 0 if node.last_k is None else max(node.last_k, 0)
+        policy = node.policy
+        events = policy.request(
+            k,
+            mode,
+            samples=node.count,
+            needed=node.window,
+            check=lambda: node.block.ddpc.excitation(
+                node.slot, min_innovation=policy.params.min_innovation
+            ),
+        )
         if mode is Mode.PID:
-            node.auto = False
-            was = node.mode
-            node.mode, node.blending = Mode.PID, False
-            # A resume on the kept predictor would switch back to DDPC by itself.
-            node.frozen = None
             node.recent.clear()
-            if was is Mode.DDPC:
-                # The PID takes over from the input applied last (it was not tracked
-                # sample by sample while DDPC ran: that would cost every node every step).
+            if events:
+                # Out of DDPC: the PID takes over from the input applied last (it was not
+                # tracked sample by sample while DDPC ran: that would cost every node every step).
                 node.pid.track(node.last_u, node.reference, node.last_y)
-                return [Event(node_id, max(k, 0), EventKind.SWITCHED_MANUAL, Mode.PID, 0.0)]
-            return []
-        node.auto = True
-        if node.mode is Mode.DDPC:
-            return []
-        if node.count < node.window:
-            return [
-                Event(node_id, max(k, 0), EventKind.SWITCH_REFUSED, Mode.PID, float(node.count))
-            ]
-        report = node.block.ddpc.excitation(node.slot, min_innovation=POLICY.min_innovation)
-        if not report.sufficient:
-            return [
-                Event(node_id, max(k, 0), EventKind.EXCITATION_LOW, Mode.PID, report.innovation)
-            ]
-        self._enter_ddpc(node)
-        return [Event(node_id, max(k, 0), EventKind.SWITCHED_MANUAL, Mode.DDPC, report.cond)]
+        return events
 
     def forget(self, node_id: int) -> list[Event]:
         """Drop a node's data (kept parameters): its next sample starts a bootstrap."""
@@ -356,7 +336,7 @@ class Fleet:
             rows, newest, used = self._admit(node, recs, events)
             if newest is None:
                 continue
-            if node.frozen is not None:
+            if node.policy.kept is not None:
                 node.recent.extend(rows)
             if rows:
                 entry = pushes.setdefault(id(node.block), (node.block, []))
@@ -383,33 +363,32 @@ class Fleet:
                 self.stale += 1
                 continue
             if not (math.isfinite(rec.u) and math.isfinite(rec.y)):
-                events.append(Event(node.node_id, rec.k, EventKind.REJECTED, node.mode, 0.0))
+                events.append(Event(node.node_id, rec.k, EventKind.REJECTED, node.policy.mode, 0.0))
                 continue
             if node.last_k is not None and rec.k > node.last_k + 1:
                 missing = rec.k - node.last_k - 1
-                if missing <= POLICY.max_gap and node.sent is not None:
+                action = node.policy.gap(missing, can_fill=node.sent is not None)
+                if action is GapAction.FILL:
                     for i in range(1, missing + 1):
                         tick = node.last_k + i
                         u = node.sent_value(tick)
                         w = i / (missing + 1)
                         rows.append((node.last_u if u is None else u,
                                      (1 - w) * node.last_y + w * rec.y))  # fmt: skip
-                    events.append(
-                        Event(node.node_id, rec.k, EventKind.GAP_FILLED, node.mode, float(missing))
-                    )
+                    events.append(node.policy.filled(rec.k, missing))
                 else:
                     # Too long to describe one trajectory: collect a fresh window (the PID
                     # takes over from the input just applied, bumplessly), keeping the last
                     # predictor to resume DDPC on once N new samples exist.
                     rows.clear()
-                    frozen = node.frozen if node.frozen is not None else self._predictor(node)
+                    kept = node.policy.kept
+                    if action is GapAction.SNAPSHOT:
+                        kept = self._predictor(node)
                     y_before = node.last_y
                     self._reset(node)
-                    node.frozen = frozen
                     take_over(node.pid, node.reference, y_before, (rec.u, rec.y),
                               missing + 1, node.dt)  # fmt: skip
-                    kind = EventKind.GAP_RESTART if frozen is None else EventKind.GAP_RESUME
-                    events.append(Event(node.node_id, rec.k, kind, Mode.PID, float(missing)))
+                    events.append(node.policy.restarted(rec.k, missing, kept))
             rows.append((rec.u, rec.y))
             node.last_k, node.last_u, node.last_y = rec.k, rec.u, rec.y
             newest = rec
@@ -447,40 +426,26 @@ class Fleet:
         ddpc: dict[int, tuple[_Block, list[tuple[_Node, SampleRecord, int]]]] = {}
         for item in due:
             node, rec, _ = item
-            if node.frozen is not None:
-                if node.count < node.window:
+            policy = node.policy
+            full = node.count == node.window
+            if policy.kept is not None:
+                if not full:
                     answers.append(self._resume_answer(node, rec, item[2], events))
                     continue
-                node.frozen = None  # a full fresh window: DDPC goes on, live
+                policy.refilled()  # a full fresh window: DDPC goes on, live
                 node.recent.clear()
-                node.mode = Mode.DDPC
-            ready = node.count == node.window and rec.k >= node.next_check
-            if node.mode is Mode.PID and node.auto and ready:
-                self._check_switch(node, rec.k, events)
-            if node.mode is Mode.PID:
+            if policy.check_due(rec.k, window_full=full):
+                report = node.block.ddpc.excitation(
+                    node.slot, min_innovation=policy.params.min_innovation
+                )
+                events.append(policy.checked(rec.k, report))
+            if policy.mode is Mode.PID:
                 answers.append(self._pid_answer(node, rec, item[2]))
             else:
                 ddpc.setdefault(id(node.block), (node.block, []))[1].append(item)
         for block, items in ddpc.values():
             answers.extend(self._ddpc_answers(block, items, events))
         return answers
-
-    def _check_switch(self, node: _Node, k: int, events: list[Event]) -> None:
-        report = node.block.ddpc.excitation(node.slot, min_innovation=POLICY.min_innovation)
-        if report.sufficient:
-            self._enter_ddpc(node)
-            events.append(Event(node.node_id, k, EventKind.SWITCHED_AUTO, Mode.DDPC, report.cond))
-        else:
-            node.next_check = k + POLICY.recheck_every
-            events.append(
-                Event(node.node_id, k, EventKind.EXCITATION_LOW, Mode.PID, report.innovation)
-            )
-
-    @staticmethod
-    def _enter_ddpc(node: _Node) -> None:
-        node.mode = Mode.DDPC
-        node.blending = POLICY.blend_samples > 0
-        node.blend_done = 0
 
     @staticmethod
     def _dithered(node: _Node, k: int, values: Sequence[float], amplitude: float) -> list[float]:
@@ -502,7 +467,7 @@ class Fleet:
 
     def _predictor(self, node: _Node) -> tuple[np.ndarray, np.ndarray] | None:
         """``(Lw, Lu)`` of a node in DDPC on a full window, None otherwise (or if singular)."""
-        if node.mode is not Mode.DDPC or node.count < node.window:
+        if node.policy.mode is not Mode.DDPC or node.count < node.window:
             return None
         try:
             lw, lu = node.block.ddpc.predictor(node.slot)
@@ -515,10 +480,10 @@ class Fleet:
     ) -> Answer:
         """While a fresh window fills after a long gap: PID, then DDPC on the kept predictor."""
         p = node.params
-        assert node.frozen is not None
+        assert node.policy.kept is not None
         if len(node.recent) < p.horizon:
             return self._pid_answer(node, rec, skipped)
-        lw, lu = node.frozen
+        lw, lu = node.policy.kept
         w_p = np.array([y for _, y in node.recent] + [u for u, _ in node.recent])
         committed = self._committed(node, rec)
         try:
@@ -533,15 +498,11 @@ class Fleet:
             )[:, 0]
         except (ArithmeticError, ValueError, np.linalg.LinAlgError):
             # Back to PID until the fresh window is full and passes the switch check.
-            node.frozen = None
+            events.append(node.policy.failed(rec.k))
             node.recent.clear()
-            node.mode = Mode.PID
             node.pid.track(rec.u, node.reference, rec.y)
-            events.append(Event(node.node_id, rec.k, EventKind.FAILED, Mode.PID, 0.0))
             return self._pid_answer(node, rec, skipped)
-        if node.mode is not Mode.DDPC:
-            node.mode = Mode.DDPC
-            events.append(Event(node.node_id, rec.k, EventKind.RESUMED, Mode.DDPC, 0.0))
+        events.extend(node.policy.resumed(rec.k))
         values = np.clip(seq, p.u_min, p.u_max).tolist()
         if p.ddpc_dither > 0.0:
             values = self._dithered(node, rec.k, values, p.ddpc_dither)
@@ -589,7 +550,7 @@ class Fleet:
                     node, rec, _ = item
                     self._reset(node)
                     node.pid.track(rec.u, node.reference, rec.y)
-                    events.append(Event(node.node_id, rec.k, EventKind.FAILED, Mode.PID, 0.0))
+                    events.append(node.policy.failed(rec.k))
                     seqs[i] = 0.0
         count = len(items)
         # Columns u_min, u_max, dither amplitude: one array, not three (a call costs µs).
@@ -609,29 +570,22 @@ class Fleet:
         else:
             rows = clipped.tolist()
         answers: list[Answer] = []
-        blend_n = POLICY.blend_samples
         for i, (node, rec, skipped) in enumerate(items):
-            if node.mode is Mode.PID:  # failed above
+            if node.policy.mode is Mode.PID:  # failed above
                 answers.append(self._pid_answer(node, rec, skipped))
                 continue
             values = rows[i]
-            if node.blending:
+            weights = node.policy.blend_weights(len(values))
+            if weights is not None:
                 # Both ends are inside the limits, so every blend of them is too; the
-                # dither goes on top of the blend, as SwitchingController adds it.
+                # dither goes on top of the blend.
                 pid_u = node.pid.update(node.reference, rec.y, node.elapsed(rec.k))
-                done = node.blend_done + 1
                 values = [
                     w * v + (1.0 - w) * pid_u
-                    for w, v in zip(
-                        (min(1.0, (done + j) / blend_n) for j in range(len(values))),
-                        clipped[i].tolist(),
-                        strict=True,
-                    )
+                    for w, v in zip(weights, clipped[i].tolist(), strict=True)
                 ]
                 if dither is not None:
                     values = np.clip(np.array(values) + dither[i], lo[i], hi[i]).tolist()
-                node.blend_done = done
-                node.blending = done < blend_n
             fixed = committed[i]
             if fixed:
                 # Committed inputs go back exactly as sent (their dither is already in them).
@@ -689,7 +643,7 @@ class Fleet:
                 params.columns,
                 lam=params.lam,
                 increment_penalty=params.increment_penalty,
-                ridge=POLICY.ridge,
+                ridge=params.ridge,
             )
             block = _Block(ddpc, list(range(size - 1, -1, -1)))
             blocks.append(block)

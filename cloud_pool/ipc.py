@@ -24,7 +24,7 @@ type  record             fields after the type byte
 ====  =================  =====================================================================
 1     SAMPLE             node u32, k u64, t_edge_send_ns u64, u f64, y f64, delay_ns i64 (-1:
                          none), t_recv_ns u64
-2     CONFIGURE          node u32, :class:`NodeParams` (fixed 88 bytes), mode u8 (0 PID, 1
+2     CONFIGURE          node u32, :class:`NodeParams` (fixed 116 bytes), mode u8 (0 PID, 1
                          DDPC: the mode to resume in when the history fills the window), count
                          u32, then ``count`` times k u64, u f64, y f64 (oldest first)
 3     SET_REFERENCE      node u32, r f64
@@ -55,7 +55,7 @@ from common.protocol import MAX_HORIZON, Mode
 _U32 = struct.Struct("!I")
 _SAMPLE = struct.Struct("!BIQQddqQ")
 _CONFIGURE_HEAD = struct.Struct("!BI")
-_PARAMS = struct.Struct("!QHIddBdddddddddB")
+_PARAMS = struct.Struct("!QHIddBdddddddddBIIIdd")
 _CONFIGURE_TAIL = struct.Struct("!BI")
 _HISTORY_ROW = struct.Struct("!Qdd")
 _SET_REFERENCE = struct.Struct("!BId")
@@ -125,6 +125,11 @@ class NodeParams:
     dither: float  # PRBS amplitude during the PID bootstrap (rad)
     ddpc_dither: float  # PRBS amplitude during DDPC (rad)
     auto_switch: bool  # False after an operator's set-mode pid
+    blend_samples: int  # Algorithm 2's switch (cloud_pool.switching.SwitchParams)
+    recheck_every: int
+    max_gap: int
+    min_innovation: float
+    ridge: float  # relative ridge of the DDPC least squares (cloud_pool.ddpc.predictor)
 
     @classmethod
     def from_config(cls, node: NodeConfig, *, auto_switch: bool = True) -> NodeParams:
@@ -146,6 +151,11 @@ class NodeParams:
             dither=node.dither_rad,
             ddpc_dither=node.ddpc_dither_rad,
             auto_switch=auto_switch,
+            blend_samples=node.blend_samples,
+            recheck_every=node.recheck_every,
+            max_gap=node.max_gap,
+            min_innovation=node.min_innovation,
+            ridge=node.ridge,
         )
 
     @property
@@ -171,6 +181,11 @@ class NodeParams:
             self.dither,
             self.ddpc_dither,
             int(self.auto_switch),
+            self.blend_samples,
+            self.recheck_every,
+            self.max_gap,
+            self.min_innovation,
+            self.ridge,
         )
 
     @classmethod
@@ -192,15 +207,22 @@ class NodeParams:
             dither,
             ddpc_dither,
             auto,
+            blend,
+            recheck,
+            max_gap,
+            min_innovation,
+            ridge,
         ) = _PARAMS.unpack_from(raw, offset)
         floats = (lam, mu, kp, ki, kd, fn, u_min, u_max, r, dither, ddpc_dither)
-        if not all(math.isfinite(v) for v in floats) or not 1 <= horizon <= MAX_HORIZON:
+        switch = (min_innovation, ridge)
+        if not all(math.isfinite(v) for v in floats + switch) or not 1 <= horizon <= MAX_HORIZON:
             raise IpcError("CONFIGURE holds a non-finite value or a bad horizon")
-        if period == 0 or columns == 0 or aware > 1 or auto > 1 or not u_min < u_max:
+        bad_switch = recheck == 0 or min_innovation < 0.0 or not ridge > 0.0
+        if period == 0 or columns == 0 or aware > 1 or auto > 1 or not u_min < u_max or bad_switch:
             raise IpcError("CONFIGURE holds an out-of-range parameter")
         return cls(
             period, horizon, columns, lam, mu, bool(aware), kp, ki, kd, fn, u_min, u_max, r, dither,
-            ddpc_dither, bool(auto),
+            ddpc_dither, bool(auto), blend, recheck, max_gap, min_innovation, ridge,
         )  # fmt: skip
 
 

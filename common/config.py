@@ -887,6 +887,41 @@ class NodeConfig:
             "stays exciting at rest; below half of u_max_rad − u_min_rad.",
         ),
     )
+    ridge: float = field(
+        default=defaults.DDPC_RIDGE,
+        metadata=_meta(
+            _Float(0.0, 1.0, lo_open=True),
+            "Relative ridge of the DDPC least squares, rho = ridge · trace(Z Zᵀ) / rows(Z).",
+        ),
+    )
+    blend_samples: int = field(
+        default=defaults.SWITCH_BLEND_SAMPLES,
+        metadata=_meta(
+            _Int(0, 10_000),
+            "Ticks over which the input moves from the PID's to DDPC's (0: at once).",
+        ),
+    )
+    recheck_every: int = field(
+        default=defaults.SWITCH_RECHECK_EVERY,
+        metadata=_meta(
+            _Int(1, 100_000), "Samples between excitation checks while the data are not exciting."
+        ),
+    )
+    max_gap: int = field(
+        default=defaults.SWITCH_MAX_GAP,
+        metadata=_meta(
+            _Int(0, 1000),
+            "Longest run of lost samples filled in; a longer one restarts the bootstrap "
+            "(or, in DDPC, resumes on the kept predictor).",
+        ),
+    )
+    min_innovation: float = field(
+        default=defaults.DDPC_MIN_INNOVATION,
+        metadata=_meta(
+            _Float(0.0, 1.0),
+            "Least excitation of Uf beyond Wp (relative to σmax of [Wp; Uf]) to switch to DDPC.",
+        ),
+    )
 
     @property
     def sample_period_ns(self) -> int:

@@ -57,6 +57,13 @@ DDPC_REFRESH_EVERY: Final = 500
 #: Least excitation of Uf beyond Wp (relative to sigma_max(Z)) before switching to DDPC.
 DDPC_MIN_INNOVATION: Final = 1e-3
 
+#: Algorithm 2's switch, per node: ticks of the PID-to-DDPC blend, samples between excitation
+#: checks while they fail, and the longest run of lost samples filled in (a longer one restarts
+#: the bootstrap, or resumes DDPC on the kept predictor).
+SWITCH_BLEND_SAMPLES: Final = 25
+SWITCH_RECHECK_EVERY: Final = 25
+SWITCH_MAX_GAP: Final = 5
+
 #: PRBS dither added by the cloud to the input (rad), during the PID bootstrap and during
 #: DDPC. The paper has neither (0: off). A closed loop at rest slowly loses the excitation
 #: that determines Lu: on the ball-beam 0.005-0.01 rad keeps a DDPC step from starting the

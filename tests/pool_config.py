@@ -41,6 +41,11 @@ NODE_PARAMS = NodeParams(
     dither=0.01,
     ddpc_dither=0.0,
     auto_switch=True,
+    blend_samples=25,
+    recheck_every=25,
+    max_gap=5,
+    min_innovation=1e-3,
+    ridge=1e-8,
 )
 
 BIN = Path(sys.executable).parent

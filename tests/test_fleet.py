@@ -1,4 +1,4 @@
-"""The batched Algorithm 2 of a worker (cloud_pool.fleet), held to SwitchingController."""
+"""The batched Algorithm 2 of a worker (cloud_pool.fleet), held to the independent oracle."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 from pool_config import NODE_PARAMS
+from switching_oracle import OracleController, OracleParams
 
 from cloud_pool import fleet as fleet_module
-from cloud_pool.fleet import POLICY, Answer, Fleet, clean_history
+from cloud_pool.fleet import Answer, Fleet, clean_history
 from cloud_pool.ipc import Configure, Event, EventKind, HistoryRow, NodeParams, SampleRecord
-from cloud_pool.switching import SwitchingController, SwitchingParams
 from common.pid import PidParams
 from common.plant import BallBeam, BallBeamParams
 from common.protocol import Mode
@@ -63,18 +63,18 @@ def _fleet(*ids: int, params: NodeParams = PARAMS) -> Fleet:
 
 
 @pytest.mark.parametrize("ddpc_dither", [0.0, 0.005])
-def test_matches_switching_controller(ddpc_dither: float) -> None:
+def test_matches_the_independent_oracle(ddpc_dither: float) -> None:
     ids = [0, 1, 2]
     params = dataclasses.replace(PARAMS, ddpc_dither=ddpc_dither)
     fleet = _fleet(*ids, params=params)
     oracles = {
-        i: SwitchingController(
-            SwitchingParams(
+        i: OracleController(
+            OracleParams(
                 horizon=PARAMS.horizon,
                 columns=PARAMS.columns,
                 lam=PARAMS.lam,
                 pid=(PidParams(9.0, 3.0, 7.5, 10.0, -0.8, 0.8),),
-                bootstrap_dither=params.dither,
+                dither=params.dither,
                 ddpc_dither=params.ddpc_dither,
                 dither_seed=i,
             ),
@@ -89,17 +89,16 @@ def test_matches_switching_controller(ddpc_dither: float) -> None:
         answers, events = fleet.step(samples)
         loop.events += events
         for a, s in zip(answers, samples, strict=True):
-            ref = oracles[a.node_id].step(s.k, (s.u,), (s.y,))
-            assert not isinstance(ref, type(None))
-            assert ref.mode is a.mode, f"node {a.node_id} tick {s.k}"
-            worst = max(worst, float(np.max(np.abs(np.array(ref.sequence)[:, 0] - a.values))))
+            mode, sequence = oracles[a.node_id].step(s.k, (s.u,), (s.y,))
+            assert mode is a.mode, f"node {a.node_id} tick {s.k}"
+            worst = max(worst, float(np.max(np.abs(sequence[:, 0] - a.values))))
         loop.advance(answers)
     switched = [e for e in loop.events if e.kind is EventKind.SWITCHED_AUTO]
     assert len(switched) == 3 and all(e.k == WINDOW - 1 for e in switched)
     assert worst < 1e-6
 
 
-def _to_ddpc(ids: list[int], ticks: int = WINDOW + POLICY.blend_samples + 40) -> Loop:
+def _to_ddpc(ids: list[int], ticks: int = WINDOW + PARAMS.blend_samples + 40) -> Loop:
     loop = Loop(_fleet(*ids), ids)
     loop.run(ticks)
     for i in ids:
@@ -135,7 +134,7 @@ def test_short_gap_is_filled_and_ddpc_continues() -> None:
 
 def test_long_gap_in_ddpc_resumes_on_the_kept_predictor() -> None:
     loop = _to_ddpc([1])
-    loop.run(POLICY.max_gap + 20, ids=[])  # the edge went silent
+    loop.run(PARAMS.max_gap + 20, ids=[])  # the edge went silent
     before = len(loop.events)
     answers = loop.run(WINDOW + 5)
     kinds = [e.kind for e in loop.events[before:]]
@@ -154,7 +153,7 @@ def test_long_gap_in_ddpc_resumes_on_the_kept_predictor() -> None:
 def _resuming() -> Loop:
     """A node in DDPC, silent for a long gap, back for N + 2 samples: DDPC on the kept predictor."""
     loop = _to_ddpc([1])
-    loop.run(POLICY.max_gap + 20, ids=[])
+    loop.run(PARAMS.max_gap + 20, ids=[])
     loop.run(PARAMS.horizon + 2)
     assert loop.answers[1][-1].mode is Mode.DDPC and loop.fleet.collected(1) < WINDOW
     return loop
@@ -187,7 +186,7 @@ def test_a_failing_resume_falls_back_to_pid_until_the_window_is_full(
 def test_long_gap_in_bootstrap_restarts_it() -> None:
     loop = Loop(_fleet(1), [1])
     loop.run(20)
-    loop.run(POLICY.max_gap + 1, ids=[])
+    loop.run(PARAMS.max_gap + 1, ids=[])
     answers = loop.run(3)
     assert loop.events[-1].kind is EventKind.GAP_RESTART
     assert answers[-1].collected == 3
@@ -212,7 +211,7 @@ def test_restore_from_history_resumes_ddpc_at_once() -> None:
 
 def test_restore_after_a_long_gap_keeps_only_what_follows_it() -> None:
     rows = [HistoryRow(k, 0.0, 0.1) for k in range(50)]
-    after = 50 + POLICY.max_gap + 1  # one sample more lost than a gap that is filled
+    after = 50 + PARAMS.max_gap + 1  # one sample more lost than a gap that is filled
     rows += [HistoryRow(k, 0.0, 0.1) for k in range(after, after + 30)]
     f = Fleet()
     events = f.configure([Configure(1, PARAMS, Mode.DDPC, tuple(rows))])
@@ -223,8 +222,10 @@ def test_restore_after_a_long_gap_keeps_only_what_follows_it() -> None:
 def test_clean_history() -> None:
     rows = [HistoryRow(3, 1.0, 10.0), HistoryRow(1, 0.0, 0.0), HistoryRow(3, 1.0, 10.0)]
     rows.append(HistoryRow(4, float("nan"), 0.0))
-    assert clean_history(rows, 10) == [(0.0, 0.0), (0.5, 5.0), (1.0, 10.0)]
-    assert clean_history(rows, 2) == [(0.5, 5.0), (1.0, 10.0)]
+    assert clean_history(rows, 10, max_gap=5) == [(0.0, 0.0), (0.5, 5.0), (1.0, 10.0)]
+    assert clean_history(rows, 2, max_gap=5) == [(0.5, 5.0), (1.0, 10.0)]
+    # The node's own max_gap decides: a one-sample gap is too long for max_gap = 0.
+    assert clean_history(rows, 10, max_gap=0) == [(1.0, 10.0)]
 
 
 def test_manual_modes() -> None:
@@ -296,7 +297,7 @@ def test_delay_aware_repeats_committed_inputs(ddpc_dither: float) -> None:
     f = Fleet()
     f.configure([Configure(1, params, Mode.PID, ())])
     loop = Loop(f, [1])
-    loop.run(WINDOW + POLICY.blend_samples + 5)
+    loop.run(WINDOW + PARAMS.blend_samples + 5)
     prev = loop.answers[1][-1]
     s = loop.sample(1)
     delayed = s._replace(delay_ns=2 * PARAMS.sample_period_ns + 1)  # two ticks committed
@@ -313,7 +314,7 @@ def test_a_long_gap_in_a_step_barely_moves_the_ball_off_its_path() -> None:
         loop = _to_ddpc([1])
         loop.fleet.set_reference(1, 0.25)
         loop.run(8)  # the ball is moving
-        lost = POLICY.max_gap + 5
+        lost = PARAMS.max_gap + 5
         loop.run(lost, ids=[] if gap else None)
         loop.run(60)
         if gap:
