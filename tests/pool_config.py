@@ -32,13 +32,18 @@ NODE_PARAMS = NodeParams(
     pid_kp=9.0,
     pid_ki=3.0,
     pid_kd=7.5,
-    pid_filter_n=10.0,
+    pid_derivative_filter_n=10.0,
     u_min=-0.8,
     u_max=0.8,
     reference=0.2,
     dither=0.01,
     ddpc_dither=0.0,
     auto_switch=True,
+    blend_samples=25,
+    recheck_every=25,
+    max_gap=5,
+    min_innovation=1e-3,
+    ridge=1e-8,
 )
 
 
