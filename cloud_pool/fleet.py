@@ -53,6 +53,7 @@ import numpy as np
 
 from cloud_pool.ddpc.batched import BatchedDdpc
 from cloud_pool.ddpc.control import control_law
+from cloud_pool.ddpc.prefilter import OutputPrefilter
 from cloud_pool.ipc import (
     Configure,
     Event,
@@ -70,7 +71,7 @@ MIN_BLOCK = 16
 
 _NOTHING: list[float] = []  # no committed inputs (shared: never mutated)
 
-GroupKey = tuple[int, int, float, float, float]  # N, j, lambda, mu, ridge
+GroupKey = tuple[int, int, float, float, float, int]  # N, j, lambda, mu, ridge, gate max age
 
 
 class Answer(NamedTuple):
@@ -103,10 +104,12 @@ class _Node:
         "last_k",
         "last_u",
         "last_y",
+        "last_yf",
         "node_id",
         "params",
         "pid",
         "policy",
+        "prefilter",
         "recent",
         "reference",
         "sent",
@@ -135,19 +138,29 @@ class _Node:
             )
         )
         self.recent: deque[tuple[float, float]] = deque(maxlen=params.horizon)
+        self.prefilter = (
+            OutputPrefilter(params.prefilter_hz, self.dt) if params.prefilter_hz > 0 else None
+        )
         self.restart()
 
     def restart(self) -> None:
         """Empty window, PID mode (the caller resets the slot and the PID's state)."""
         self.policy.restart()
         self.recent.clear()
+        if self.prefilter is not None:
+            self.prefilter.reset()
         self.count = 0
         self.last_k: int | None = None
         self.last_u = 0.0
         self.last_y = 0.0
+        self.last_yf = 0.0  # last_y through the prefilter: what the PID and the window see
         self.answered_k: int | None = None
         self.sent: tuple[float, ...] | None = None
         self.sent_k = -1
+
+    def row(self, u: float, y: float) -> tuple[float, float]:
+        """The window's row of a sample: ``y`` through the node's prefilter, if any."""
+        return (u, y) if self.prefilter is None else (u, self.prefilter.step(y))
 
     def elapsed(self, k: int) -> float:
         """Seconds since the sample last answered (the PID's ``dt``)."""
@@ -167,7 +180,14 @@ class _Node:
 
 def group_key(params: NodeParams) -> GroupKey:
     """Nodes with equal keys share one batch (``BatchedDdpc`` has one shape and one cost)."""
-    return (params.horizon, params.columns, params.lam, params.increment_penalty, params.ridge)
+    return (
+        params.horizon,
+        params.columns,
+        params.lam,
+        params.increment_penalty,
+        params.ridge,
+        params.gate_max_age,
+    )
 
 
 def clean_history(
@@ -246,7 +266,8 @@ class Fleet:
                 self._nodes[cmd.node_id] = node
                 rows = clean_history(cmd.history, node.window, node.policy.params.max_gap)
                 loads.append((node, rows, cmd))
-        self._load([(node, rows) for node, rows, _ in loads])
+        filtered = {id(node): [node.row(u, y) for u, y in rows] for node, rows, _ in loads}
+        self._load([(node, filtered[id(node)]) for node, _, _ in loads])
         for node, rows, cmd in loads:
             if not cmd.history:
                 continue
@@ -255,7 +276,8 @@ class Fleet:
             node.answered_k = node.last_k
             if rows:
                 node.last_u, node.last_y = rows[-1]
-                node.pid.track(node.last_u, node.reference, node.last_y)
+                node.last_yf = filtered[id(node)][-1][1]
+                node.pid.track(node.last_u, node.reference, node.last_yf)
             # The edge was in DDPC: resume it at once, no new blend.
             node.policy.restore(cmd.mode, window_full=node.count == node.window)
             events.append(
@@ -293,7 +315,7 @@ class Fleet:
             if events:
                 # Out of DDPC: the PID takes over from the input applied last (it was not
                 # tracked sample by sample while DDPC ran: that would cost every node every step).
-                node.pid.track(node.last_u, node.reference, node.last_y)
+                node.pid.track(node.last_u, node.reference, node.last_yf)
         return events
 
     def forget(self, node_id: int) -> list[Event]:
@@ -373,8 +395,8 @@ class Fleet:
                         tick = node.last_k + i
                         u = node.sent_value(tick)
                         w = i / (missing + 1)
-                        rows.append((node.last_u if u is None else u,
-                                     (1 - w) * node.last_y + w * rec.y))  # fmt: skip
+                        rows.append(node.row(node.last_u if u is None else u,
+                                             (1 - w) * node.last_y + w * rec.y))  # fmt: skip
                     events.append(node.policy.filled(rec.k, missing))
                 else:
                     # Too long to describe one trajectory: collect a fresh window (the PID
@@ -389,8 +411,9 @@ class Fleet:
                     take_over(node.pid, node.reference, y_before, (rec.u, rec.y),
                               missing + 1, node.dt)  # fmt: skip
                     events.append(node.policy.restarted(rec.k, missing, kept))
-            rows.append((rec.u, rec.y))
-            node.last_k, node.last_u, node.last_y = rec.k, rec.u, rec.y
+            row = node.row(rec.u, rec.y)
+            rows.append(row)
+            node.last_k, node.last_u, node.last_y, node.last_yf = rec.k, rec.u, rec.y, row[1]
             newest = rec
             used += 1
         return rows, newest, used
@@ -458,7 +481,7 @@ class Fleet:
 
     def _pid_answer(self, node: _Node, rec: SampleRecord, skipped: int) -> Answer:
         p = node.params
-        u = node.pid.update(node.reference, rec.y, node.elapsed(rec.k))
+        u = node.pid.update(node.reference, node.last_yf, node.elapsed(rec.k))
         if p.dither > 0.0:
             values = tuple(self._dithered(node, rec.k, (u,) * p.horizon, p.dither))
         else:
@@ -500,7 +523,7 @@ class Fleet:
             # Back to PID until the fresh window is full and passes the switch check.
             events.append(node.policy.failed(rec.k))
             node.recent.clear()
-            node.pid.track(rec.u, node.reference, rec.y)
+            node.pid.track(rec.u, node.reference, node.last_yf)
             return self._pid_answer(node, rec, skipped)
         events.extend(node.policy.resumed(rec.k))
         values = np.clip(seq, p.u_min, p.u_max).tolist()
@@ -549,7 +572,7 @@ class Fleet:
                 except (ArithmeticError, ValueError, RuntimeError, np.linalg.LinAlgError):
                     node, rec, _ = item
                     self._reset(node)
-                    node.pid.track(rec.u, node.reference, rec.y)
+                    node.pid.track(rec.u, node.reference, node.last_yf)
                     events.append(node.policy.failed(rec.k))
                     seqs[i] = 0.0
         count = len(items)
@@ -579,7 +602,7 @@ class Fleet:
             if weights is not None:
                 # Both ends are inside the limits, so every blend of them is too; the
                 # dither goes on top of the blend.
-                pid_u = node.pid.update(node.reference, rec.y, node.elapsed(rec.k))
+                pid_u = node.pid.update(node.reference, node.last_yf, node.elapsed(rec.k))
                 values = [
                     w * v + (1.0 - w) * pid_u
                     for w, v in zip(weights, clipped[i].tolist(), strict=True)
@@ -644,6 +667,7 @@ class Fleet:
                 lam=params.lam,
                 increment_penalty=params.increment_penalty,
                 ridge=params.ridge,
+                gate_max_age=params.gate_max_age or None,
             )
             block = _Block(ddpc, list(range(size - 1, -1, -1)))
             blocks.append(block)

@@ -24,7 +24,7 @@ type  record             fields after the type byte
 ====  =================  =====================================================================
 1     SAMPLE             node u32, k u64, t_edge_send_ns u64, u f64, y f64, delay_ns i64 (-1:
                          none), t_recv_ns u64
-2     CONFIGURE          node u32, :class:`NodeParams` (fixed 116 bytes), mode u8 (0 PID, 1
+2     CONFIGURE          node u32, :class:`NodeParams` (fixed 144 bytes), mode u8 (0 PID, 1
                          DDPC: the mode to resume in when the history fills the window), count
                          u32, then ``count`` times k u64, u f64, y f64 (oldest first)
 3     SET_REFERENCE      node u32, r f64
@@ -55,7 +55,7 @@ from common.protocol import MAX_HORIZON, Mode
 _U32 = struct.Struct("!I")
 _SAMPLE = struct.Struct("!BIQQddqQ")
 _CONFIGURE_HEAD = struct.Struct("!BI")
-_PARAMS = struct.Struct("!QHIddBdddddddddBIIIdd")
+_PARAMS = struct.Struct("!QHIddBdddddddddBIIIddId")
 _CONFIGURE_TAIL = struct.Struct("!BI")
 _HISTORY_ROW = struct.Struct("!Qdd")
 _SET_REFERENCE = struct.Struct("!BId")
@@ -130,6 +130,8 @@ class NodeParams:
     max_gap: int
     min_innovation: float
     ridge: float  # relative ridge of the DDPC least squares (cloud_pool.ddpc.predictor)
+    gate_max_age: int  # samples a gated column may stay (cloud_pool.ddpc.selection); 0: no gate
+    prefilter_hz: float  # low-pass on y before the DDPC window (cloud_pool.ddpc.prefilter); 0: off
 
     @classmethod
     def from_config(cls, node: NodeConfig, *, auto_switch: bool = True) -> NodeParams:
@@ -156,6 +158,12 @@ class NodeParams:
             max_gap=node.max_gap,
             min_innovation=node.min_innovation,
             ridge=node.ridge,
+            gate_max_age=(
+                max(1, round(node.column_max_age_s / node.sample_period_s))
+                if node.column_gate
+                else 0
+            ),
+            prefilter_hz=node.prefilter_hz,
         )
 
     @property
@@ -186,6 +194,8 @@ class NodeParams:
             self.max_gap,
             self.min_innovation,
             self.ridge,
+            self.gate_max_age,
+            self.prefilter_hz,
         )
 
     @classmethod
@@ -212,17 +222,20 @@ class NodeParams:
             max_gap,
             min_innovation,
             ridge,
+            gate_max_age,
+            prefilter_hz,
         ) = _PARAMS.unpack_from(raw, offset)
-        floats = (lam, mu, kp, ki, kd, fn, u_min, u_max, r, dither, ddpc_dither)
+        floats = (lam, mu, kp, ki, kd, fn, u_min, u_max, r, dither, ddpc_dither, prefilter_hz)
         switch = (min_innovation, ridge)
         if not all(math.isfinite(v) for v in floats + switch) or not 1 <= horizon <= MAX_HORIZON:
             raise IpcError("CONFIGURE holds a non-finite value or a bad horizon")
-        bad_switch = recheck == 0 or min_innovation < 0.0 or not ridge > 0.0
+        bad_switch = recheck == 0 or min_innovation < 0.0 or not ridge > 0.0 or prefilter_hz < 0
         if period == 0 or columns == 0 or aware > 1 or auto > 1 or not u_min < u_max or bad_switch:
             raise IpcError("CONFIGURE holds an out-of-range parameter")
         return cls(
             period, horizon, columns, lam, mu, bool(aware), kp, ki, kd, fn, u_min, u_max, r, dither,
-            ddpc_dither, bool(auto), blend, recheck, max_gap, min_innovation, ridge,
+            ddpc_dither, bool(auto), blend, recheck, max_gap, min_innovation, ridge, gate_max_age,
+            prefilter_hz,
         )  # fmt: skip
 
 

@@ -948,9 +948,11 @@ class NodeConfig:
         metadata=_meta(_Float(0.0, 1e6), "Weight on input increments Δu (0 = the paper's cost)."),
     )
     delay_aware: bool = field(
-        default=False,
+        default=defaults.DDPC_DELAY_AWARE,
         metadata=_meta(
-            _Bool(), "Account for the measured delay in the prediction (beyond the paper)."
+            _Bool(),
+            "Delay-aware DDPC: the inputs the edge has committed during the round trip are "
+            "pinned in the sequence (beyond the paper; needs the edge's aligned policy).",
         ),
     )
     pid_kp: float = field(
@@ -995,6 +997,29 @@ class NodeConfig:
         metadata=_meta(
             _Float(0.0, 1.0, lo_open=True),
             "Relative ridge of the DDPC least squares, rho = ridge · trace(Z Zᵀ) / rows(Z).",
+        ),
+    )
+    column_gate: bool = field(
+        default=defaults.DDPC_COLUMN_GATE,
+        metadata=_meta(
+            _Bool(),
+            "Excitation-gated data: the predictor keeps the j columns that carry information "
+            "(transients) rather than the last j; false is the paper's sliding window.",
+        ),
+    )
+    column_max_age_s: float = field(
+        default=defaults.DDPC_COLUMN_MAX_AGE_S,
+        metadata=_meta(
+            _Float(0.0, 1e6, lo_open=True),
+            "With column_gate: no column is kept longer than this (s), informative or not.",
+        ),
+    )
+    prefilter_hz: float = field(
+        default=defaults.DDPC_PREFILTER_HZ,
+        metadata=_meta(
+            _Float(0.0, math.inf),
+            "Cut-off of the low-pass on y before the DDPC window and w_p (Hz; 0: off); "
+            "below the Nyquist frequency 1 / (2 sample_period_s).",
         ),
     )
     blend_samples: int = field(
@@ -1051,6 +1076,13 @@ class NodeConfig:
                 "([Wp; Uf] has 3N rows and needs at least as many columns)",
             )
         yield from _check_order("u_min_rad", self.u_min_rad, "u_max_rad", self.u_max_rad)
+        nyquist = 0.5 / self.sample_period_s
+        if self.prefilter_hz >= nyquist:
+            yield (
+                "prefilter_hz",
+                f"got {self.prefilter_hz:g}; allowed: 0 (off) or below the Nyquist frequency "
+                f"1 / (2 sample_period_s) = {nyquist:g} Hz",
+            )
         for name in ("dither_rad", "ddpc_dither_rad"):
             amplitude = getattr(self, name)
             if amplitude >= (self.u_max_rad - self.u_min_rad) / 2:

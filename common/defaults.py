@@ -42,13 +42,31 @@ SERIAL_TIMEOUT_S: Final = 0.005
 OFFSET_FILTER_WINDOW: Final = 64
 
 #: DDPC horizon (block rows) and Hankel columns, and the input weight lambda.
-#: Tuned on the paper's ball-beam in SI units (m, rad; see docs/plant.md): with
-#: lambda = 0.1 the slowest closed-loop pole sits at 0.99996 (a 450 s time
-#: constant) and N = 10 (0.2 s) overshoots 43 %; N = 20, lambda = 1e-4 settles a
-#: 5 cm step in about 1 s. For a noisy sensor use N = 30, j = 500, lambda = 1e-3.
+#: Chosen on the paper's ball-beam in SI units (m, rad; docs/plant.md) for the family
+#: the robustness experiment runs (sensor noise up to 2 mm, starts 15 cm off, slower
+#: servos, other balls; docs/ddpc.md, "A real sensor"): N = 20 (0.4 s); j = 400
+#: columns, 2N + j - 1 = 439 samples (8.8 s of PID bootstrap), enough for the excitation
+#: gate to keep a whole transient; lambda = 1e-3 settles a 5 cm step in about 2 s
+#: (1e-4 is faster noise-free but turns a 1 mm sensor's noise into input).
 HORIZON_N: Final = 20
-WINDOW_J: Final = 100
-LAMBDA: Final = 1e-4
+WINDOW_J: Final = 400
+LAMBDA: Final = 1e-3
+
+#: Delay-aware DDPC (cloud_pool.ddpc.control): the first rows of each sequence are the
+#: inputs the edge will already have applied when it arrives, so the rest is optimal given
+#: them; with the edge's aligned compensator it is exact, and it degrades least with the
+#: round trip (docs/ddpc.md, "Delay").
+DDPC_DELAY_AWARE: Final = True
+
+#: Excitation-gated data selection (cloud_pool.ddpc.selection): the predictor learns from the
+#: j columns that carry information, the transients, instead of the last j samples; none is
+#: kept longer than this, so a plant that changes at rest is relearnt within it.
+DDPC_COLUMN_GATE: Final = True
+DDPC_COLUMN_MAX_AGE_S: Final = 600.0
+#: Cut-off of the 2nd-order Butterworth low-pass on y before it enters the DDPC window and
+#: w_p (Hz; 0: off). 8 Hz is 8x the ball loop's bandwidth and passes its transients; it
+#: takes a 1 mm sensor's noise off the past vector (docs/ddpc.md, "A real sensor").
+DDPC_PREFILTER_HZ: Final = 8.0
 
 #: Relative ridge of the DDPC least squares: rho = RIDGE * trace(Z Z^T) / rows(Z).
 DDPC_RIDGE: Final = 1e-8
@@ -65,11 +83,11 @@ SWITCH_RECHECK_EVERY: Final = 25
 SWITCH_MAX_GAP: Final = 5
 
 #: PRBS dither added by the cloud to the input (rad), during the PID bootstrap and during
-#: DDPC. The paper has neither (0: off). A closed loop at rest slowly loses the excitation
-#: that determines Lu: on the ball-beam 0.005-0.01 rad keeps a DDPC step from starting the
-#: wrong way after seconds at rest (docs/demo.md).
-BOOTSTRAP_DITHER_RAD: Final = 0.0
-DDPC_DITHER_RAD: Final = 0.0
+#: DDPC. The paper has neither (0: off). Without the bootstrap's the closed-loop data do not
+#: determine Lu and the pool refuses to switch; the one during DDPC keeps the excitation
+#: check meaningful after a rest (docs/demo.md).
+BOOTSTRAP_DITHER_RAD: Final = 0.01
+DDPC_DITHER_RAD: Final = 0.005
 
 #: Bootstrap PID of the paper's experiment (parallel form).
 PID_KP: Final = 9.0

@@ -34,6 +34,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from common import defaults
 from common.compensator import CompensatorPolicy
 from lab.experiment import run_experiment
 from lab.harness import RunError
@@ -88,6 +89,9 @@ def demo_plan(args: argparse.Namespace) -> RunPlan:
                 policy=CompensatorPolicy(args.compensator),
                 reference_m=FIRST_REFERENCES_M[i % 3],
                 reference_steps=((change_at, SECOND_REFERENCES_M[i % 3]),),
+                # The shipped delay-aware DDPC needs the aligned compensator at the edge.
+                delay_aware=defaults.DDPC_DELAY_AWARE
+                and CompensatorPolicy(args.compensator) is CompensatorPolicy.ALIGNED,
             )
         )
     return RunPlan(tuple(nodes), args.duration, args.seed, args.plant_config, args.out)

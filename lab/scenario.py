@@ -52,20 +52,13 @@ from telemetry.metrics import DelayStats, change_points, step_metrics
 FINAL_WINDOW_S = 5.0
 #: A ball closer than this to either end of the beam has hit (or all but hit) its stop.
 END_MARGIN_M = 0.001
-#: DDPC settings of every node (cloud.toml [[nodes]]): the project's N and j,
-#: 2N + j - 1 = 139 samples, 2.8 s of PID at Ts = 20 ms. lambda weighs u (rad)
-#: against y (m); 1e-3 (the default is 1e-4) settles a 5 cm step in about 3 s with
-#: less input activity (docs/demo.md, "Why these settings").
+#: DDPC settings of every node: the product's defaults (common/defaults.py says why), so
+#: the demo and the experiments run what a user gets from an empty [[nodes]] table.
 HORIZON_N = defaults.HORIZON_N
 COLUMNS_J = defaults.WINDOW_J
-LAMBDA = 1e-3
-#: PRBS excitation added by the pool during the PID bootstrap (rad): without it
-#: closed-loop data do not determine Lu and the pool refuses to switch.
-DITHER_RAD = 0.01
-#: PRBS excitation added by the pool during DDPC (rad): at rest the sliding window
-#: otherwise loses the excitation that determines Lu within seconds, and a later
-#: reference step then often starts the wrong way, by centimetres (docs/demo.md).
-DDPC_DITHER_RAD = 0.005
+LAMBDA = defaults.LAMBDA
+DITHER_RAD = defaults.BOOTSTRAP_DITHER_RAD
+DDPC_DITHER_RAD = defaults.DDPC_DITHER_RAD
 #: Input limits, inside the fake drive's 45-degree servo stop.
 U_LIMIT_RAD = 0.7
 

@@ -44,6 +44,9 @@ NODE_PARAMS = NodeParams(
     max_gap=5,
     min_innovation=1e-3,
     ridge=1e-8,
+    # The paper's sliding window, unfiltered: tests that compare with an oracle need it.
+    gate_max_age=0,
+    prefilter_hz=0.0,
 )
 
 

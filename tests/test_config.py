@@ -167,7 +167,11 @@ def test_minimal_cloud_config_takes_the_defaults(cfg_dir: Path) -> None:
         defaults.LAMBDA,
     )
     assert first.reference_m == defaults.REFERENCE_M
-    assert not first.delay_aware
+    assert first.delay_aware is defaults.DDPC_DELAY_AWARE
+    assert (first.column_gate, first.prefilter_hz) == (
+        defaults.DDPC_COLUMN_GATE,
+        defaults.DDPC_PREFILTER_HZ,
+    )
     assert first.pid_params().u_max == 0.8
     assert [n.id for n in cfg.nodes] == [1, 2]
 
@@ -498,3 +502,12 @@ def test_serial_table_opens_the_drive_config(cfg_dir: Path) -> None:
     serial = load_edge_config(write(cfg_dir, table)).serial
     shared = {f.name: getattr(serial, f.name) for f in fields(DriveSerialConfig)}
     assert DriveSerialConfig(**shared).parity == "O"
+
+
+def test_prefilter_must_stay_below_the_nyquist_frequency(cfg_dir: Path) -> None:
+    table = cloud_table()
+    table["nodes"][0]["prefilter_hz"] = 25.0  # Nyquist at Ts = 20 ms
+    with pytest.raises(ConfigError, match=r"prefilter_hz.*Nyquist.*25 Hz"):
+        load_cloud_config(write(cfg_dir, table))
+    table["nodes"][0]["prefilter_hz"] = 0.0  # off
+    assert load_cloud_config(write(cfg_dir, table)).nodes[0].prefilter_hz == 0.0

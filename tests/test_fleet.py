@@ -322,3 +322,46 @@ def test_a_long_gap_in_a_step_barely_moves_the_ball_off_its_path() -> None:
         return np.array([a.sample.y for a in loop.answers[1][-60:]])
 
     assert np.max(np.abs(path(gap=True) - path(gap=False))) < 0.012
+
+
+# --- a real sensor ------------------------------------------------------------------------------
+
+#: The shipped DDPC settings (common/defaults.py) and the paper's plain method (j = 100, the
+#: window slides on every sample, y unfiltered), with the tests' PID and limits.
+SHIPPED = dataclasses.replace(
+    NODE_PARAMS, horizon=20, columns=400, lam=1e-3, ddpc_dither=0.005, gate_max_age=30_000,
+    prefilter_hz=8.0,
+)  # fmt: skip
+PAPER = dataclasses.replace(SHIPPED, columns=100, gate_max_age=0, prefilter_hz=0.0)
+
+
+def _noisy_step(params: NodeParams, seed: int) -> tuple[float, float]:
+    """Overshoot and IAE (mm, mm s) of a 5 cm step after 20 s at rest, on a 1 mm sensor."""
+    fleet = Fleet()
+    fleet.configure([Configure(1, params, Mode.PID, ())])
+    plant = BallBeam(
+        BallBeamParams(
+            substep=0.005, initial_position=0.05, noise_std=0.001, quantisation=0.0005, seed=seed
+        )
+    )
+    u, k_step, errors = 0.0, 1500, []
+    for k in range(2000):
+        if k == k_step:
+            fleet.set_reference(1, 0.25)
+        answers, _ = fleet.step([SampleRecord(1, k, k, u, plant.output()[0], -1, 0)])
+        u = answers[0].values[0]
+        plant.step([u], 0.02)
+        if k >= k_step:
+            errors.append(plant.true_position - 0.25)
+    e = np.array(errors)
+    return float(e.max()) * 1e3, float(np.abs(e).sum() * 0.02) * 1e3
+
+
+def test_on_a_noisy_sensor_the_gated_filtered_window_keeps_the_step_clean() -> None:
+    """1 mm of noise, 0.5 mm ADC, a 15 cm start: the shipped DDPC steps cleanly, the plain
+    window of the paper overshoots by centimetres on the same plants (measured: 38-48 mm)."""
+    shipped = [_noisy_step(SHIPPED, seed) for seed in (0, 1, 2)]
+    paper = [_noisy_step(PAPER, seed) for seed in (0, 1, 2)]
+    assert all(overshoot <= 25.0 for overshoot, _ in shipped), shipped
+    assert max(overshoot for overshoot, _ in paper) > 25.0, paper
+    assert max(iae for _, iae in shipped) < min(iae for _, iae in paper), (shipped, paper)

@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 from cloud_pool.ddpc.control import check_weights, penalty_matrix, solve_control, stack_reference
 from cloud_pool.ddpc.excitation import ExcitationReport, check_excitation
 from cloud_pool.ddpc.predictor import GramPredictor
+from cloud_pool.ddpc.selection import ColumnStore
 from cloud_pool.ddpc.window import FloatArray, HankelMatrices, HankelWindow, IndexArray
 from common.defaults import (
     DDPC_MIN_INNOVATION,
@@ -42,6 +43,10 @@ class BatchedDdpc:
         ``B``.
     horizon, columns, n_inputs, n_outputs, lam, increment_penalty, ridge, refresh_every
         As for :class:`~cloud_pool.ddpc.controller.DdpcController` (fast path).
+    gate_max_age
+        None: the predictor learns from the last ``j`` columns (the paper's sliding window).
+        An int: from the ``j`` columns an excitation gate kept, none older than this many
+        samples (:mod:`cloud_pool.ddpc.selection`).
 
     Raises
     ------
@@ -61,10 +66,18 @@ class BatchedDdpc:
         increment_penalty: float = 0.0,
         ridge: float = DDPC_RIDGE,
         refresh_every: int = DDPC_REFRESH_EVERY,
+        gate_max_age: int | None = None,
     ) -> None:
         self._window = HankelWindow(horizon, columns, n_inputs, n_outputs, n_plants=n_plants)
         check_weights(lam, increment_penalty)
-        self._predictor = GramPredictor(self._window, ridge=ridge, refresh_every=refresh_every)
+        self.store = (
+            None
+            if gate_max_age is None
+            else ColumnStore(self._window.dims, self._window.n_plants, max_age=gate_max_age)
+        )
+        self._predictor = GramPredictor(
+            self._window, ridge=ridge, refresh_every=refresh_every, store=self.store
+        )
         self._dims = self._window.dims
         self._b = self._window.n_plants
         self._mu = float(increment_penalty)

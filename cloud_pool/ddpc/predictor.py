@@ -51,6 +51,7 @@ import scipy.linalg
 import scipy.linalg.blas
 from scipy.linalg import lapack
 
+from cloud_pool.ddpc.selection import ColumnStore
 from cloud_pool.ddpc.window import Dims, FloatArray, HankelMatrices, HankelWindow, IndexArray, Slide
 from common.defaults import DDPC_REFRESH_EVERY, DDPC_RIDGE
 
@@ -174,8 +175,8 @@ def _predictor_parts(
     dims: Dims,
     ridge: float,
     plant_ids: IndexArray,
-) -> tuple[FloatArray, FloatArray]:
-    # Returns Lu (K, Np, Nm) and Lw w_p (K, Np) from the factor (see the module docstring).
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    # Returns Lu (K, Np, Nm), Lw w_p (K, Np) and the factor (see the module docstring).
     a = _factorise(scratch, gram, wp, dims, ridge, plant_ids)
     n_c, n_z, n_w = dims.n_c, dims.n_z, dims.n_w
     lw_wp = np.einsum("kij,kj->ki", a[:, n_z:n_c, :n_z], a[:, n_c, :n_z])
@@ -184,7 +185,7 @@ def _predictor_parts(
         # Lu R_uu = R_yu: a right-sided triangular solve (BLAS trsm; LAPACK trtrs is 2x slower
         # here because it wants the transposed right-hand side copied).
         lu[i] = _TRSM(1.0, a[i, n_w:n_z, n_w:n_z], a[i, n_z:n_c, n_w:n_z], side=1, lower=1)
-    return lu, np.asarray(lw_wp, dtype=np.float64)
+    return lu, np.asarray(lw_wp, dtype=np.float64), a
 
 
 class GramPredictor:
@@ -201,6 +202,10 @@ class GramPredictor:
         Relative ridge ``> 0`` (module docstring).
     refresh_every
         Recompute ``S`` from the window every this many pushes.
+    store
+        Excitation-gated data selection (:mod:`cloud_pool.ddpc.selection`): ``S`` is the Gram
+        of the store's columns, which the gate lets in, instead of the window's last ``j``.
+        None: the paper's sliding window.
     """
 
     def __init__(
@@ -209,11 +214,13 @@ class GramPredictor:
         *,
         ridge: float = DDPC_RIDGE,
         refresh_every: int = DDPC_REFRESH_EVERY,
+        store: ColumnStore | None = None,
     ) -> None:
         check_options(ridge, refresh_every, "fast")
         d = window.dims
         b = window.n_plants
         self._window = window
+        self._store = store
         self._dims = d
         self._b = b
         self._ridge = float(ridge)
@@ -239,15 +246,20 @@ class GramPredictor:
         if slide.filled is not None:
             # Plants still filling need no Gram; one that just filled gets it built exactly.
             for b in slide.filled:
+                if self._store is not None:
+                    self._store.fill(int(b), self._window.columns(int(b)))
                 # Phase b % refresh_every staggers later refreshes of plants that filled together.
                 self.refresh(int(b), since=int(b) % self._refresh_every)
         moved = slide.moved
         c_in, c_out = slide.entering, slide.leaving
+        every = slide.every
+        if self._store is not None and moved.size:
+            enters, c_out = self._store.offer(moved, c_in)
+            if not enters.all():
+                moved, c_in, c_out, every = moved[enters], c_in[enters], c_out[enters], False
         for s in range(0, moved.size, d.chunk):
             # With every plant in natural order, slices avoid gather/scatter copies.
-            sel: slice | IndexArray = (
-                slice(s, s + d.chunk) if slide.every else moved[s : s + d.chunk]
-            )
+            sel: slice | IndexArray = slice(s, s + d.chunk) if every else moved[s : s + d.chunk]
             self._gram[sel] += _rank2(c_in[s : s + d.chunk], c_out[s : s + d.chunk])
         since = self._since_refresh[moved] + 1
         self._since_refresh[moved] = since
@@ -260,9 +272,9 @@ class GramPredictor:
                 self.refresh(int(b))
 
     def refresh(self, b: int, since: int = 0) -> None:
-        """Recompute plant ``b``'s Gram matrix from its window (``since``: the stagger phase)."""
+        """Recompute plant ``b``'s Gram matrix from its data (``since``: the stagger phase)."""
         d = self._dims
-        cols = self._window.columns(b)
+        cols = self._window.columns(b) if self._store is None else self._store.columns(b)
         self._gram[b] = cols @ cols.T
         self._since_refresh[b] = since
         self._peak_trace[b] = self._diag[b, : d.n_z].sum()
@@ -287,11 +299,13 @@ class GramPredictor:
         for s in range(0, stale.size, d.chunk):
             part = stale[s : s + d.chunk]
             sel: slice | IndexArray = slice(part[0], part[-1] + 1) if run else part
-            lu, lw_wp = _predictor_parts(
+            lu, lw_wp, factor = _predictor_parts(
                 self._scratch, self._gram[sel], self._window.past_rows(part), d, self._ridge, part
             )
             self._lu[sel] = lu
             self._lw_wp[sel] = lw_wp
+            if self._store is not None:
+                self._store.set_factors(part, factor[:, : d.n_c, : d.n_c])
         self._stale[stale] = False
         return self._lu[idx], self._lw_wp[idx]
 
@@ -309,6 +323,8 @@ class GramPredictor:
 
     def reset(self, idx: IndexArray) -> None:
         """Forget the plants ``idx`` (their window was reset)."""
+        if self._store is not None:
+            self._store.reset(idx)
         self._gram[idx] = 0.0
         self._peak_trace[idx] = 0.0
         self._stale[idx] = True
