@@ -23,6 +23,13 @@ operator sends can stop the pool except ``stop``.
 field specs and cross-key rules of :class:`common.config.NodeConfig`), so a value
 the config file would refuse is refused here with the same message.
 
+Limits: a request line is at most :data:`MAX_LINE` bytes and JSON nested at most
+:data:`MAX_DEPTH` deep (deeper gets an error response, not a traceback); at most
+:data:`MAX_CLIENTS` connections are served at once, and one that leaves a request
+unfinished (or sends none) for ``idle_timeout_s`` (:data:`IDLE_TIMEOUT_S`) gets an
+``idle timeout`` error line and is closed, so idle clients cannot lock others out
+(one that finds every slot taken waits up to twice that, then gets ``busy``).
+
 Access: the socket file is created with mode 0600 inside a directory the pool
 owns, and each connection's peer credentials (``SO_PEERCRED``) must be the pool's
 own user or root.
@@ -49,8 +56,13 @@ log = logging.getLogger(__name__)
 
 #: Longest request line accepted (bytes).
 MAX_LINE = 64 * 1024
-#: Connections served at once; more wait for the kernel's backlog.
+#: Connections served at once; more wait (at most one idle timeout) for a slot.
 MAX_CLIENTS = 16
+#: Seconds a connection may take to send a whole request line before it is closed.
+IDLE_TIMEOUT_S = 30.0
+#: Deepest JSON nesting of a request: json's recursive decoder would otherwise
+#: raise RecursionError (about 1,000 levels), and no command needs more than 3.
+MAX_DEPTH = 32
 #: Keys ``set-params`` refuses: they identify the node or must match its edge.
 FIXED_KEYS = frozenset({"id", "key_id", "key_file", "sample_period_s"})
 
@@ -149,6 +161,8 @@ class CommandHandler:
 
     def handle(self, line: bytes) -> dict[str, Any]:
         """One request line; its response object. Never raises on bad input."""
+        if _nesting(line) > MAX_DEPTH:
+            return {"ok": False, "error": f"request nested deeper than {MAX_DEPTH} levels"}
         try:
             request = json.loads(line)
         except (UnicodeDecodeError, ValueError) as err:
@@ -200,6 +214,26 @@ class CommandHandler:
         return {"stopping": True}
 
 
+def _nesting(line: bytes) -> int:
+    """Upper bound of the JSON nesting depth of ``line``, without parsing it.
+
+    Brackets inside strings count too, which can only over-estimate: a request
+    that needs them that deep is refused, which no command does.
+    """
+    depth = deepest = 0
+    for byte in line.translate(None, _NOT_BRACKETS):
+        if byte in _OPENING:
+            depth += 1
+            deepest = max(deepest, depth)
+        else:
+            depth -= 1
+    return deepest
+
+
+_OPENING = b"[{"
+_NOT_BRACKETS = bytes(b for b in range(256) if b not in b"[]{}")
+
+
 def _peer_allowed(sock: socket.socket) -> bool:
     """Whether the connecting process runs as our user (or root)."""
     try:
@@ -221,12 +255,23 @@ class ControlServer:
         What the commands act on.
     after_command
         Called after every command (the front flushes queued worker commands).
+    idle_timeout_s
+        How long a connection may take over a request line before it is closed;
+        one that finds every slot taken waits twice that for a free one, then
+        gets a ``busy`` error.
     """
 
-    def __init__(self, path: Path, operator: Operator, after_command: Callable[[], None]) -> None:
+    def __init__(
+        self,
+        path: Path,
+        operator: Operator,
+        after_command: Callable[[], None],
+        idle_timeout_s: float = IDLE_TIMEOUT_S,
+    ) -> None:
         self.path = path
         self._handler = CommandHandler(operator)
         self._after = after_command
+        self._idle_timeout_s = idle_timeout_s
         self._server: asyncio.base_events.Server | None = None
         self._slots = asyncio.Semaphore(MAX_CLIENTS)
 
@@ -286,8 +331,18 @@ class ControlServer:
                 writer.write(b'{"ok": false, "error": "permission denied"}\n')
                 await writer.drain()
                 return
-            async with self._slots:
+            try:
+                # Twice the idle timeout: by then every slot held when we came has
+                # either served a request or been cut.
+                await asyncio.wait_for(self._slots.acquire(), 2 * self._idle_timeout_s)
+            except TimeoutError:
+                writer.write(b'{"ok": false, "error": "busy: too many operator connections"}\n')
+                await writer.drain()
+                return
+            try:
                 await self._serve(reader, writer)
+            finally:
+                self._slots.release()
         except (ConnectionError, asyncio.IncompleteReadError):
             pass  # the client went away
         finally:
@@ -298,7 +353,11 @@ class ControlServer:
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         while True:
             try:
-                line = await reader.readline()
+                line = await asyncio.wait_for(reader.readline(), self._idle_timeout_s)
+            except TimeoutError:
+                writer.write(b'{"ok": false, "error": "idle timeout"}\n')
+                await writer.drain()
+                return
             except (asyncio.LimitOverrunError, ValueError):
                 writer.write(b'{"ok": false, "error": "request line too long"}\n')
                 await writer.drain()

@@ -114,9 +114,9 @@ def test_ctl_help_lists_the_commands(capsys: pytest.CaptureFixture[str]) -> None
         assert cmd in out
 
 
-def _serve(tmp_path: Path, op: FakeOperator, action: Any) -> Any:
+def _serve(tmp_path: Path, op: FakeOperator, action: Any, idle_timeout_s: float = 30.0) -> Any:
     async def run() -> Any:
-        server = ControlServer(tmp_path / "run" / "ctl.sock", op, lambda: None)
+        server = ControlServer(tmp_path / "run" / "ctl.sock", op, lambda: None, idle_timeout_s)
         await server.start()
         try:
             return await asyncio.to_thread(action, server.path)
@@ -188,3 +188,68 @@ def test_stale_socket_is_replaced_but_a_live_one_is_not(tmp_path: Path) -> None:
     path.write_text("not a socket")
     with pytest.raises(OSError, match="not a socket"):
         asyncio.run(ControlServer(path, FakeOperator(), lambda: None).start())
+
+
+def _lines(sock: socket.socket, count: int) -> list[dict[str, Any]]:
+    """Read ``count`` response lines (or until the server closes)."""
+    data = b""
+    while data.count(b"\n") < count:
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        data += chunk
+    return [json.loads(line) for line in data.splitlines()]
+
+
+def test_deep_and_oversized_requests_get_an_error_and_no_traceback(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    deep = b"[" * 30_000 + b"]" * 30_000 + b"\n"  # 60 kB: under the size limit
+
+    def action(path: Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+        with socket.socket(socket.AF_UNIX) as sock:
+            sock.settimeout(10)
+            sock.connect(str(path))
+            sock.sendall(deep + b'{"cmd": "drain"}\n')
+            nested = _lines(sock, 2)
+        with socket.socket(socket.AF_UNIX) as sock:
+            sock.settimeout(10)
+            sock.connect(str(path))
+            sock.sendall(b"x" * (200 * 1024) + b"\n")
+            oversized = _lines(sock, 1)
+        return nested, oversized
+
+    with caplog.at_level("DEBUG"):
+        nested, oversized = _serve(tmp_path, FakeOperator(), action)
+    assert nested[0] == {"ok": False, "error": "request nested deeper than 32 levels"}
+    assert nested[1]["ok"], "the connection stays usable"
+    assert oversized == [{"ok": False, "error": "request line too long"}]
+    assert not [r for r in caplog.records if r.exc_info], "no traceback logged"
+
+
+def test_idle_clients_are_cut_so_a_seventeenth_is_served(tmp_path: Path) -> None:
+    from cloud_pool.control_api import MAX_CLIENTS
+
+    def action(path: Path) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
+        idle = []
+        for _ in range(MAX_CLIENTS):
+            sock = socket.socket(socket.AF_UNIX)
+            sock.settimeout(20)
+            sock.connect(str(path))
+            sock.sendall(b'{"cmd": "sta')  # a request begun and never finished
+            idle.append(sock)
+        try:
+            with socket.socket(socket.AF_UNIX) as late:
+                late.settimeout(20)  # a guard only: served after one idle timeout
+                late.connect(str(path))
+                late.sendall(b'{"cmd": "status"}\n')
+                answer = _lines(late, 1)
+            cut = [_lines(sock, 1) for sock in idle]
+        finally:
+            for sock in idle:
+                sock.close()
+        return answer, cut
+
+    answer, cut = _serve(tmp_path, FakeOperator(), action, idle_timeout_s=0.5)
+    assert answer[0]["ok"] and answer[0]["result"]["binds"] == 0
+    assert cut == [[{"ok": False, "error": "idle timeout"}]] * MAX_CLIENTS
