@@ -25,6 +25,14 @@ with several sinks stalls all of them. With one stream per output a viewer that
 is down costs only its own queue's batches; the ``.rrd`` file stays complete
 and ``submit()`` never waits.
 
+A recording's disk can fill or hang: the sink waits at most ``open_timeout_s``
+for the file to open (a hung disk then only costs the file's own queue, like a
+viewer that is down); after each batch the file output has Rerun flush it, so a
+failed write is seen, counted (``write_errors``) and logged once; and before each
+batch it checks the file system's free space, and when that falls under
+``disk_reserve_bytes`` plus room for the footer, it ends the recording there, a
+valid ``.rrd`` with its footer, and counts what follows as dropped.
+
 Streams are created inside the output threads, in the process that uses them;
 a sink inherited over ``fork`` refuses records (an inherited stream silently
 drops data). In a multi-process pool each process makes its own sink from
@@ -35,6 +43,7 @@ drops data). In a multi-process pool each process makes its own sink from
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import itertools
 import logging
@@ -103,6 +112,14 @@ FINAL_DELIVERY_CHECK_S = 1.0
 #: After a failed check the next waits this long, doubling up to the maximum: each
 #: timed-out flush stays queued inside Rerun and logs an error when it gives up.
 DELIVERY_BACKOFF_S = (1.0, 60.0)
+#: How long the sink waits for its file output to open (a hung disk must not hang the pool).
+OPEN_TIMEOUT_S = 5.0
+#: Free space a recording's file system keeps: below it (plus room for the footer)
+#: the recording ends, complete, and later batches are dropped (counted).
+DISK_RESERVE_BYTES = 1 << 20
+#: Footer (manifest) bytes kept free per chunk written: Rerun 0.41 writes about 2 kB
+#: per chunk of ours at close (a column summary per component), 70 B for a bare one.
+FOOTER_BYTES_PER_CHUNK = 3072
 #: ``delay/offset`` gets a row when the estimate moved this much since its last row.
 OFFSET_DEADBAND_NS = 100_000
 
@@ -159,6 +176,13 @@ class SinkConfig:
         Nodes known at start, for the first blueprint (others are added as they appear).
     close_timeout_s
         How long :meth:`TelemetrySink.close` waits for each thread.
+    open_timeout_s
+        How long the constructor waits for the file output to open; a file that
+        takes longer (a hung disk) is not awaited: its batches queue meanwhile.
+    disk_reserve_bytes
+        Free space the recording leaves on its file system: once less would be
+        left (with room for the footer and the next batch), the recording ends
+        there, complete. 0 turns the check off.
     """
 
     recording_id: str
@@ -176,6 +200,8 @@ class SinkConfig:
     name: str = "pool"
     node_ids: tuple[int, ...] = ()
     close_timeout_s: float = 15.0
+    open_timeout_s: float = OPEN_TIMEOUT_S
+    disk_reserve_bytes: int = DISK_RESERVE_BYTES
 
     @classmethod
     def new(cls, **options: object) -> SinkConfig:
@@ -277,12 +303,19 @@ class OutputStats:
     records_pending
         gRPC client only: records handed to Rerun whose delivery the viewer has not
         confirmed yet (all of them while the endpoint is down); 0 once it does.
+    write_errors
+        File only: batches not written because a write failed or the recording
+        ended for lack of disk space (also counted in the drops).
+    error
+        File only: why the recording ended early (``None`` while it is written).
     """
 
     batches_sent: int
     batches_dropped: int
     records_dropped: int
     records_pending: int = 0
+    write_errors: int = 0
+    error: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -356,6 +389,13 @@ class _Output:
         self.records_pending = 0
         self._next_check = 0.0  # time.monotonic() of the next delivery check
         self._backoff = DELIVERY_BACKOFF_S[0]
+        # The file output's health: why it stopped writing, and what its footer needs.
+        self._records_file = name == "file" and config.rrd_path is not None
+        self.write_errors = 0
+        self.lost: str | None = None
+        self._chunks_written = 0
+        self._largest_batch = 0  # bytes the file grew by at most per batch
+        self._size = 0
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{name}", daemon=True)
         self._thread.start()
 
@@ -371,7 +411,12 @@ class _Output:
     def stats(self) -> OutputStats:
         with self._cond:
             return OutputStats(
-                self.batches_sent, self.batches_dropped, self.records_dropped, self.records_pending
+                self.batches_sent,
+                self.batches_dropped,
+                self.records_dropped,
+                self.records_pending,
+                self.write_errors,
+                self.lost,
             )
 
     def _run(self) -> None:
@@ -393,7 +438,14 @@ class _Output:
                     break
                 item, records = self._queue.popleft()
                 stopping = self._stopping
-            if isinstance(item, rrb.Blueprint):
+            if self._records_file:
+                if not self._write_file(stream, item):
+                    with self._cond:
+                        self.write_errors += 1
+                        self.batches_dropped += 1
+                        self.records_dropped += records
+                    continue
+            elif isinstance(item, rrb.Blueprint):
                 stream.send_blueprint(item, make_active=True, make_default=True)
             else:
                 rr.send_chunks(item, recording=stream)
@@ -430,9 +482,77 @@ class _Output:
             self.batches_pending += 1
             self.records_pending += records
 
-    def _finish(self, stream: rr.RecordingStream) -> None:
-        if self.name == "file":
+    def _write_file(self, stream: rr.RecordingStream, item: _Item) -> bool:
+        """Write one item to the recording and flush it; ``False`` if it was not written.
+
+        Before writing: if the file system would be left with less than the
+        reserve, end the recording here (its footer written). After: a failed
+        flush means Rerun's writer gave up; the file then ends where it broke.
+        """
+        if self.lost is not None:
+            return False
+        path = self._config.rrd_path
+        assert path is not None
+        chunks = 0 if isinstance(item, rrb.Blueprint) else len(item)
+        if self._config.disk_reserve_bytes > 0:
+            try:
+                fs = os.statvfs(path.parent)
+            except OSError as exc:
+                self._lose(stream, f"cannot check free space: {exc}")
+                return False
+            free = fs.f_bavail * fs.f_frsize
+            footer = FOOTER_BYTES_PER_CHUNK * (self._chunks_written + chunks)
+            need = self._config.disk_reserve_bytes + footer + 2 * self._largest_batch
+            if free < need:
+                self._lose(stream, f"disk nearly full: {free} bytes free, {need} kept in reserve")
+                return False
+        try:
+            if isinstance(item, rrb.Blueprint):
+                stream.send_blueprint(item, make_active=True, make_default=True)
+            else:
+                rr.send_chunks(item, recording=stream)
             stream.flush()
+        except Exception as exc:  # Rerun raises a bare RuntimeError when its writer died
+            self._lose(None, f"write failed: {exc}")
+            return False
+        self._chunks_written += chunks
+        try:
+            size = os.stat(path).st_size
+        except OSError:  # not a regular file's size (a pipe), or it was removed
+            size = self._size
+        self._largest_batch = max(self._largest_batch, size - self._size)
+        self._size = size
+        return True
+
+    def _lose(self, stream: rr.RecordingStream | None, why: str) -> None:
+        """Stop writing the recording, once: log why; end it with its footer if ``stream``."""
+        if stream is not None:
+            try:
+                stream.disconnect()  # the footer goes in here
+            except Exception as exc:  # the footer did not fit after all
+                why += f"; closing it failed too: {exc}"
+        with self._cond:
+            self.lost = why
+        ending = "the file is complete up to here" if stream is not None else "its end is cut"
+        log.error(
+            "telemetry: recording %s stopped (%s); %s; later batches are dropped (counted "
+            "in the telemetry status as write_errors)",
+            self._config.rrd_path,
+            why,
+            ending,
+        )
+
+    def _finish(self, stream: rr.RecordingStream) -> None:
+        if self._records_file:
+            if self.lost is None:
+                try:
+                    stream.flush()
+                except Exception as exc:  # the writer died on the last batch
+                    self._lose(None, f"write failed: {exc}")
+            if self.lost is not None:
+                with contextlib.suppress(Exception):
+                    stream.disconnect()  # already ended, or broken: release it
+                return
         delivered = (
             self._delivered(stream, FINAL_DELIVERY_CHECK_S) if self._checks_delivery else True
         )
@@ -452,7 +572,8 @@ class _Output:
             self._stopping = True
             self._cond.notify()
         self._thread.join(timeout_s)
-        if self._thread.is_alive() and self._stream is not None:
+        # A file stuck on a hung disk would hang disconnect() too: leave its thread.
+        if self._thread.is_alive() and self._stream is not None and not self._records_file:
             # Stuck inside Rerun on an unreachable endpoint: disconnecting drops
             # its pending data and unblocks the thread.
             self._stream.disconnect()
@@ -863,8 +984,13 @@ class TelemetrySink:
         # Attaching to a viewer that is down takes Rerun ~5 s; that output's
         # batches queue meanwhile, so only the outputs that can fail are awaited.
         for out in self._outputs:
-            if out.name != "connect":
-                out.ready.wait()
+            if out.name != "connect" and not out.ready.wait(config.open_timeout_s):
+                log.error(
+                    "telemetry: %s output not open after %g s (a hung disk?); not waiting "
+                    "for it: its batches queue meanwhile, the oldest dropped (counted)",
+                    out.name,
+                    config.open_timeout_s,
+                )
         errors = [out.error for out in self._outputs if out.error is not None]
         if errors:
             for out in self._outputs:
@@ -883,7 +1009,14 @@ class TelemetrySink:
             path = config.rrd_path
 
             def to_file(stream: rr.RecordingStream, bp: rrb.Blueprint) -> None:
-                stream.set_sinks(rr.FileSink(path), default_blueprint=bp)
+                # Opened here first, without the GIL, and held until Rerun has it open:
+                # Rerun opens the file holding the GIL, so a hung disk (or a pipe nobody
+                # reads) would stop the whole process.
+                held = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+                try:
+                    stream.set_sinks(rr.FileSink(path), default_blueprint=bp)
+                finally:
+                    os.close(held)
 
             out["file"] = to_file
         if config.connect_url is not None:
