@@ -35,6 +35,7 @@ from cloud_pool.control_api import ControlServer
 from cloud_pool.front import Front
 from cloud_pool.pool import spawn_context
 from common.config import CloudConfig, ConfigError, load_cloud_config
+from common.epoch import EpochFileError
 
 if TYPE_CHECKING:
     from telemetry.sink import TelemetrySink
@@ -119,7 +120,13 @@ async def _serve(config: CloudConfig, args: argparse.Namespace, workers: int) ->
     except Exception as err:  # Rerun's own errors (bad path, port in use) have no common type
         print(f"dpccs-cloud: error: telemetry: {err}", file=sys.stderr)
         return EXIT_START
-    front = Front(config, workers=workers, telemetry=sink)
+    try:
+        front = Front(config, workers=workers, telemetry=sink)
+    except EpochFileError as err:
+        print(f"dpccs-cloud: error: {err}", file=sys.stderr)
+        if sink is not None:
+            sink.close()
+        return EXIT_START
     try:
         await front.start(spawn_context())
     except OSError as err:

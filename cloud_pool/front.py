@@ -71,6 +71,7 @@ from common.bind import (
     SourceLimiter,
 )
 from common.config import CloudConfig, NodeConfig
+from common.epoch import advance_epoch_file
 from common.protocol import Control, Goodbye, Mode, NetTuple, RejectReason, Sample
 from telemetry.records import BindEvent, BindKind, ExchangeRecord, ModeSwitch, PoolStats
 
@@ -288,8 +289,8 @@ class FrontCore:
     workers
         Worker processes the nodes are spread over.
     counter_epoch
-        Downlink counter epoch (wall-clock seconds at start): it must grow across
-        restarts of the pool or the edges would drop the new counters as replays.
+        Downlink counter epoch (:mod:`common.epoch`): it must grow across restarts
+        of the pool or the edges would drop the new counters as replays.
     telemetry
         Where records go, or None.
     """
@@ -815,7 +816,12 @@ class Front:
     clock
         Monotonic clock, integer nanoseconds (shared with the workers: system-wide).
     wall
-        Wall clock in seconds (the downlink counter epoch).
+        Wall clock in seconds (the downlink counter epoch, with ``pool.counter_file``).
+
+    Raises
+    ------
+    EpochFileError
+        ``pool.counter_file`` cannot be read or written.
     """
 
     def __init__(
@@ -828,9 +834,8 @@ class Front:
         wall: Callable[[], float] = time.time,
     ) -> None:
         self.config = config
-        self.core = FrontCore(
-            config, workers=workers, counter_epoch=int(wall()), telemetry=telemetry
-        )
+        epoch = advance_epoch_file(config.pool.counter_file, wall(), "pool.counter_file")
+        self.core = FrontCore(config, workers=workers, counter_epoch=epoch, telemetry=telemetry)
         self._clock = clock
         self._transport: asyncio.DatagramTransport | None = None
         self._supervisor: Supervisor | None = None

@@ -762,6 +762,14 @@ class PoolConfig:
     control_socket: Path = field(
         default=CONTROL_SOCKET, metadata=_meta(_Path(), "Unix socket of the operator API.")
     )
+    counter_file: Path | None = field(
+        default=None,
+        metadata=_meta(
+            _Path(optional=True),
+            "Where the downlink counter epoch is persisted so counters keep increasing "
+            'across restarts and clock steps (the edges\' replay windows); "" = not persisted.',
+        ),
+    )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

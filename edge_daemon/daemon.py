@@ -41,7 +41,6 @@ import gc
 import json
 import logging
 import math
-import os
 import signal
 import time
 from collections.abc import Callable
@@ -49,9 +48,9 @@ from pathlib import Path
 
 from common.compensator import Compensator
 from common.config import EdgeConfig
+from common.epoch import EpochFileError, advance_epoch_file
 from common.pid import Pid
 from common.protocol import Mode, NetTuple, Source
-from common.replay import EPOCH_MAX
 from common.session import Bound, EdgeSession, Rejected
 from edge_daemon.core import EdgeCore, TickResult
 from edge_daemon.drive import DriveLink, LinkChange, LinkState, SerialConfig
@@ -95,11 +94,11 @@ class StartupError(Exception):
 def counter_epoch(path: Path | None, wall_s: float) -> int:
     """The uplink counter epoch of this run (high 32 bits of every counter).
 
-    Without ``path``: the wall clock at start, in whole seconds, which grows
-    across restarts as long as the clock does. With ``path``
+    Without ``path``: the wall clock at start, in whole seconds. With ``path``
     (``session.counter_file``): ``max(stored + 1, wall clock)``, written through
-    (temporary file, fsync, rename) before the first packet, so it grows across
-    restarts even on a board whose clock starts at 1970 after every power cut.
+    before the first packet (:func:`common.epoch.advance_epoch_file`), so it
+    grows across restarts even on a board whose clock starts at 1970 after
+    every power cut.
 
     Raises
     ------
@@ -107,50 +106,10 @@ def counter_epoch(path: Path | None, wall_s: float) -> int:
         The file cannot be read or written, or holds something else than an
         epoch; the message names the file and the key.
     """
-    wall = int(wall_s)
-    if path is None:
-        return wall
-    where = f"{path}: session.counter_file"
     try:
-        text: str | None = path.read_text(encoding="ascii")
-    except FileNotFoundError:
-        text = None  # first start
-    except (OSError, UnicodeDecodeError) as exc:
-        raise StartupError(f"{where}: cannot read: {exc}") from None
-    epoch = wall
-    if text is not None:
-        try:
-            stored = int(text.strip())
-        except ValueError:
-            stored = -1
-        if not 0 <= stored < EPOCH_MAX:
-            raise StartupError(
-                f"{where}: holds {text.strip()[:24]!r}, not an epoch in 0..{EPOCH_MAX - 1}; "
-                "remove the file to start again from the wall clock"
-            )
-        epoch = max(stored + 1, wall)
-    if epoch > EPOCH_MAX:
-        raise StartupError(f"{where}: epoch {epoch} beyond {EPOCH_MAX}")
-    temporary = path.with_name(f".{path.name}.tmp")
-    try:
-        fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            os.write(fd, f"{epoch}\n".encode())
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(temporary, path)
-        directory = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(directory)  # the rename itself must survive a power cut
-        finally:
-            os.close(directory)
-    except OSError as exc:
-        raise StartupError(
-            f"{where}: cannot write: {exc.strerror} (the unit's StateDirectory= "
-            "provides /var/lib/dpccs; elsewhere create the directory first)"
-        ) from None
-    return epoch
+        return advance_epoch_file(path, wall_s, "session.counter_file")
+    except EpochFileError as exc:
+        raise StartupError(str(exc)) from None
 
 
 def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: int) -> EdgeCore:
