@@ -27,7 +27,7 @@ import re
 import stat
 import tomllib
 from collections.abc import Callable, Iterator
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -1000,6 +1000,35 @@ def load_cloud_config(path: str | os.PathLike[str]) -> CloudConfig:
 
 
 # --- reference documentation -------------------------------------------------------------
+
+
+def changed_keys(old: DataclassInstance, new: DataclassInstance, where: str = "") -> list[str]:
+    """The keys whose values differ between two configurations of one kind, dotted.
+
+    What a reload (SIGHUP) compares: each daemon then applies the keys it can
+    change live and names the rest in its log. A list of tables (``[[nodes]]``)
+    is one key here; the pool compares its nodes itself, by id.
+
+    Parameters
+    ----------
+    old, new
+        Two configurations (or tables) of the same class.
+    where
+        Prefix of the keys (the table's own key).
+    """
+    out: list[str] = []
+    for f in fields(old):
+        if "spec" not in f.metadata:
+            continue
+        before, after = getattr(old, f.name), getattr(new, f.name)
+        if before == after:
+            continue
+        key = _join(where, _toml_name(f))
+        if is_dataclass(before) and not isinstance(before, type) and type(before) is type(after):
+            out += changed_keys(before, after, key)
+        else:
+            out.append(key)
+    return out
 
 
 def _format_default(value: object) -> str:

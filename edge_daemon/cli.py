@@ -1,5 +1,7 @@
 """``dpccs-edge``: the command line of the edge daemon.
 
+SIGHUP reloads the configuration file (:meth:`edge_daemon.daemon.EdgeDaemon.reload`).
+
 Exit status: 0 after a clean stop (SIGTERM, SIGINT) or a passing ``--check``;
 1 if the daemon cannot start (cloud address, socket, counter file); 2 for an
 unusable configuration or command line. Errors are one line on stderr, no
@@ -13,6 +15,7 @@ import contextlib
 import logging
 import math
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -92,7 +95,9 @@ def _parser() -> argparse.ArgumentParser:
         "each sample to the cloud over UDP. Runs under systemd (Type=notify, watchdog) "
         "or from a shell. See docs/edge.md.",
         epilog="Signals: SIGTERM/SIGINT stop safely (SAFE to the drive, GOODBYE to the cloud, "
-        "exit 0); SIGUSR1 logs one 'stats {json}' line. Try it against the fake drive: "
+        "exit 0); SIGHUP reloads the configuration ([fallback] live, other changes are "
+        "logged as needing a restart); SIGUSR1 logs one 'stats {json}' line. Try it "
+        "against the fake drive: "
         "docs/edge.md, 'Running it by hand'.",
     )
     p.add_argument(
@@ -149,6 +154,8 @@ def _summary(path: Path, config: EdgeConfig) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``dpccs-edge``; returns the exit status."""
     args = _parser().parse_args(argv)
+    # SIGHUP means reload once the loop runs; until then it must not kill the daemon.
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     if resolve(args.event_loop) == "asyncio":
         keep_openssl_out()
     # Imported only now: the protocol imports hmac, and asyncio imports ssl.
@@ -165,7 +172,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     _setup_logging(args.log_level, stats_log)
     try:
-        return run(config, event_loop=args.event_loop, diagnostic_stall_s=args.diagnostic_stall)
+        return run(
+            config,
+            event_loop=args.event_loop,
+            diagnostic_stall_s=args.diagnostic_stall,
+            reload_config=lambda: load_edge_config(args.config),
+        )
     except StartupError as exc:
         logging.getLogger("dpccs.edge").error("%s: cannot start: %s", _PROG, exc)
         return 1

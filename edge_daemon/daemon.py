@@ -47,7 +47,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from common.compensator import Compensator
-from common.config import EdgeConfig
+from common.config import ConfigError, EdgeConfig, changed_keys
 from common.epoch import EpochFileError, advance_epoch_file
 from common.pid import Pid
 from common.protocol import Mode, NetTuple, Source
@@ -85,6 +85,10 @@ _NOTABLE_STATUS = (
     Status.CMD_TIMEOUT,
     Status.CLAMPED,
 )
+
+
+#: Tables of the configuration that SIGHUP applies live; other changes need a restart.
+LIVE_TABLES = frozenset({"fallback"})
 
 
 class StartupError(Exception):
@@ -152,6 +156,9 @@ class EdgeDaemon:
     diagnostic_stall_s
         If > 0, SIGUSR2 blocks the loop this long (a diagnostic: the watchdog
         pings stop, so systemd restarts the service).
+    reload_config
+        Loads the configuration file again, for SIGHUP (:meth:`reload`); ``None``:
+        SIGHUP only logs that there is nothing to reload.
     """
 
     def __init__(
@@ -160,8 +167,10 @@ class EdgeDaemon:
         *,
         notifier: Notifier | None = None,
         diagnostic_stall_s: float = 0.0,
+        reload_config: Callable[[], EdgeConfig] | None = None,
     ) -> None:
         self._config = config
+        self._reload_config = reload_config
         self._notifier = notifier if notifier is not None else Notifier()
         self._stall_s = diagnostic_stall_s
         self._period_s = config.sample_period_ns / 1e9
@@ -266,6 +275,7 @@ class EdgeDaemon:
             loop.add_signal_handler(signum, self.request_stop, signal.Signals(signum).name)
         loop.add_signal_handler(signal.SIGUSR1, self._dump_stats)
         loop.add_signal_handler(signal.SIGUSR2, self._diagnostic_stall)
+        loop.add_signal_handler(signal.SIGHUP, self.reload)
         _log.info(
             "started: node %d, cloud %s:%d (%s) from %s, drive %s, Ts %g ms, policy %s, "
             "counter epoch %d, %s loop",
@@ -282,6 +292,36 @@ class EdgeDaemon:
         )
         self._notifier.status(f"starting: HELLO sent, waiting for the drive on {serial_cfg.port}")
         _settle_memory()
+
+    def reload(self) -> None:
+        """SIGHUP: read the configuration file again and apply what can change live.
+
+        Live: the :data:`LIVE_TABLES` (the fallback PID's gains and reference: a
+        new PID takes over the old one's integral). Any other key that changed is
+        named in one log line and waits for a restart; a file that does not load
+        is reported and the running configuration kept.
+        """
+        if self._reload_config is None:
+            _log.warning("reload: no configuration file to read again")
+            return
+        try:
+            new = self._reload_config()
+        except ConfigError as exc:
+            _log.error("reload: %s; keeping the running configuration", exc)
+            return
+        changed = changed_keys(self._config, new)
+        live = [k for k in changed if k.partition(".")[0] in LIVE_TABLES]
+        fixed = [k for k in changed if k not in live]
+        core = self._core
+        if live and core is not None:
+            pid = Pid(new.fallback.params(self._limits))
+            pid.reset_to(core.fallback.integral)
+            core.fallback = pid
+            core.reference = new.fallback.reference_m
+            self._config = dataclasses.replace(self._config, fallback=new.fallback)
+        if fixed:
+            _log.warning("reload: not applied, restart to change: %s", ", ".join(fixed))
+        _log.info("reload: applied %s", ", ".join(live) or "nothing (no live key changed)")
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Begin the safe stop (SIGTERM, SIGINT); a second request is ignored."""
@@ -657,7 +697,13 @@ def _loop_name(loop: asyncio.AbstractEventLoop | None) -> str:
     return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"
 
 
-def run(config: EdgeConfig, *, event_loop: str = "auto", diagnostic_stall_s: float = 0.0) -> int:
+def run(
+    config: EdgeConfig,
+    *,
+    event_loop: str = "auto",
+    diagnostic_stall_s: float = 0.0,
+    reload_config: Callable[[], EdgeConfig] | None = None,
+) -> int:
     """Run the daemon on the chosen event loop until it stops; the exit status.
 
     ``event_loop`` is one of :data:`~edge_daemon.eventloop.EVENT_LOOPS`; ``auto``
@@ -676,6 +722,6 @@ def run(config: EdgeConfig, *, event_loop: str = "auto", diagnostic_stall_s: flo
         except ImportError:
             raise StartupError("uvloop is not installed (pip install uvloop)") from None
         factory = uvloop.new_event_loop
-    daemon = EdgeDaemon(config, diagnostic_stall_s=diagnostic_stall_s)
+    daemon = EdgeDaemon(config, diagnostic_stall_s=diagnostic_stall_s, reload_config=reload_config)
     with asyncio.Runner(loop_factory=factory) as runner:
         return runner.run(daemon.run())

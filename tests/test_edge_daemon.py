@@ -703,3 +703,39 @@ def test_counter_epoch_grows_across_restarts(tmp_path: Path) -> None:
         counter_epoch(path, 1.0)
     with pytest.raises(StartupError, match="cannot write"):
         counter_epoch(tmp_path / "missing" / "counter", 1.0)
+
+
+def test_sighup_reloads_live_keys_reports_the_rest_and_keeps_a_broken_file_out(
+    tmp_path: Path,
+) -> None:
+    async def scenario() -> None:
+        async with Rig(tmp_path) as r:
+            assert r.daemon is not None
+            await r.until(lambda: len(r.cloud_samples()) >= 25, "25 ticks under cloud control")
+            config = r.tmp / "edge.toml"
+            good = config.read_text()
+            changed = good.replace("[fallback]\n", "[fallback]\nkp = 8.0\n").replace(
+                "hello_retry_s = 0.2", "hello_retry_s = 0.3"
+            )
+            config.write_text(changed)
+            r.daemon.send_signal(signal.SIGHUP)
+            await r.until(lambda: any("reload: applied" in ln for ln in r.log.lines), "reload")
+            (applied,) = [ln for ln in r.log.lines if "reload: applied" in ln]
+            assert applied.endswith("reload: applied fallback.kp")
+            (fixed,) = [ln for ln in r.log.lines if "reload: not applied" in ln]
+            assert fixed.endswith("restart to change: session.hello_retry_s")
+
+            config.write_text(changed + "garbage =\n")
+            r.daemon.send_signal(signal.SIGHUP)
+            await r.until(lambda: any("keeping the running" in ln for ln in r.log.lines), "refusal")
+            (refused,) = [ln for ln in r.log.lines if "keeping the running" in ln]
+            assert str(config) in refused and "Traceback" not in "\n".join(r.log.lines)
+            # Still controlling: new ticks under cloud control after both reloads.
+            last = r.samples[-1].k
+            await r.until(lambda: len(r.cloud_samples(last)) >= 25, "25 more ticks")
+            status, _ = await r.stop_daemon()
+            assert status == 0
+            rows = await r.finish_drive()
+        assert rows[-1]["kind"] == "safe" and r.cloud.goodbyes == 1
+
+    asyncio.run(scenario())
