@@ -7,7 +7,11 @@
 
 Start-up problems (a configuration error, a port or control socket in use) are
 refused with one line naming the file, key and reason, and exit status 2.
-SIGTERM or SIGINT (or ``dpccs-ctl stop``) shuts down cleanly: a GOODBYE to every
+SIGHUP reloads the configuration file: the nodes' settable keys (those
+``dpccs-ctl set-params`` takes) change live, one line ``dpccs-cloud: reload:
+applied ...`` names them; every other changed key is named in one warning line
+and needs a restart; a file that does not load is reported, the running
+configuration kept. SIGTERM or SIGINT (or ``dpccs-ctl stop``) shuts down cleanly: a GOODBYE to every
 bound edge, telemetry flushed, workers joined, exit status 0. With telemetry, the
 last line on stderr is ``dpccs-cloud: telemetry summary {...}``: the sink's final
 counters as JSON (:class:`telemetry.sink.SinkStats`, drops per output included).
@@ -56,7 +60,9 @@ def _parser() -> argparse.ArgumentParser:
     serve = sub.add_parser(
         "serve",
         help="serve the edge nodes listed in a configuration file",
-        description="Serve the edge nodes of CONFIG until SIGTERM, SIGINT or 'dpccs-ctl stop'.",
+        description="Serve the edge nodes of CONFIG until SIGTERM, SIGINT or 'dpccs-ctl stop'. "
+        "SIGHUP reloads CONFIG: the nodes' settable keys change live, other changes are "
+        "logged as needing a restart (docs/cloud.md).",
     )
     serve.add_argument(
         "--config", required=True, type=Path, metavar="FILE", help="cloud.toml (see docs/cloud.md)"
@@ -150,6 +156,7 @@ async def _serve(config: CloudConfig, args: argparse.Namespace, workers: int) ->
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, front.request_stop)
+    loop.add_signal_handler(signal.SIGHUP, _reload, front, args.config)
     host, port = front.address
     print(
         f"dpccs-cloud: serving {len(config.nodes)} nodes on {host}:{port} with {workers} "
@@ -167,6 +174,24 @@ async def _serve(config: CloudConfig, args: argparse.Namespace, workers: int) ->
     return EXIT_OK
 
 
+def _reload(front: Front, path: Path) -> None:
+    """SIGHUP: read the configuration file again; apply the nodes' settable keys."""
+    try:
+        new = load_cloud_config(path)
+    except ConfigError as err:
+        log.error("reload: %s; keeping the running configuration", err)
+        return
+    try:
+        plan = front.reload(new)
+    except Exception:  # a bug of ours: report it, keep serving
+        log.exception("reload failed; the running configuration is kept")
+        return
+    if plan.not_applied:
+        log.warning("reload: not applied, restart to change: %s", ", ".join(plan.not_applied))
+    applied = ", ".join(plan.applied) or "nothing (no live key changed)"
+    print(f"dpccs-cloud: reload: applied {applied}", file=sys.stderr, flush=True)
+
+
 def _run(coro: Coroutine[Any, Any, int]) -> int:
     try:
         import uvloop
@@ -178,6 +203,8 @@ def _run(coro: Coroutine[Any, Any, int]) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``dpccs-cloud``; returns the exit status."""
     args = _parser().parse_args(argv)
+    # SIGHUP means reload once serving; until then (and in the workers) it must not kill.
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     logging.basicConfig(level=args.log_level, format="dpccs-cloud: %(levelname)s: %(message)s")
     try:
         config = load_cloud_config(args.config)

@@ -50,7 +50,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
-from common.config import ConfigError, NodeConfig
+from common.config import CloudConfig, ConfigError, NodeConfig, changed_keys
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +139,61 @@ def apply_node_params(node: NodeConfig, params: Mapping[str, object]) -> NodeCon
     for key, problem in updated._check():
         raise ConfigError("set-params", key, problem)
     return updated
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ReloadPlan:
+    """What a reload (SIGHUP) of the pool's configuration file does.
+
+    Attributes
+    ----------
+    nodes
+        Node id to its new configuration, for the nodes whose settable keys changed.
+    applied
+        Those keys, as ``nodes[id=N].key``.
+    not_applied
+        Changed keys that need a restart: every key outside ``[[nodes]]``, a
+        node's :data:`FIXED_KEYS`, and nodes added or removed.
+    """
+
+    nodes: Mapping[int, NodeConfig]
+    applied: tuple[str, ...]
+    not_applied: tuple[str, ...]
+
+
+def plan_reload(
+    running: CloudConfig, nodes: Mapping[int, NodeConfig], new: CloudConfig
+) -> ReloadPlan:
+    """Compare a reloaded file with the running pool (pure).
+
+    Parameters
+    ----------
+    running
+        The configuration the pool started with (its tables outside ``[[nodes]]``).
+    nodes
+        Each node's running configuration (``set-params`` changes included: the
+        file wins for every key it changes back).
+    new
+        The configuration file as it reads now.
+    """
+    not_applied = [key for key in changed_keys(running, new) if key != "nodes"]
+    new_nodes = {n.id: n for n in new.nodes}
+    not_applied += [f"nodes[id={i}] (removed)" for i in sorted(nodes.keys() - new_nodes.keys())]
+    not_applied += [f"nodes[id={i}] (added)" for i in sorted(new_nodes.keys() - nodes.keys())]
+    apply: dict[int, NodeConfig] = {}
+    applied: list[str] = []
+    for node_id in sorted(nodes.keys() & new_nodes.keys()):
+        old = nodes[node_id]
+        keys = changed_keys(old, new_nodes[node_id])
+        fixed = [k for k in keys if k in FIXED_KEYS]
+        live = [k for k in keys if k not in FIXED_KEYS]
+        not_applied += [f"nodes[id={node_id}].{k}" for k in fixed]
+        if live:
+            names = _toml_names()
+            kept = {names[k].name: getattr(old, names[k].name) for k in fixed}
+            apply[node_id] = dataclasses.replace(new_nodes[node_id], **kept)
+            applied += [f"nodes[id={node_id}].{k}" for k in live]
+    return ReloadPlan(apply, tuple(applied), tuple(not_applied))
 
 
 def params_view(node: NodeConfig) -> dict[str, Any]:

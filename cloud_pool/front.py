@@ -37,7 +37,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from cloud_pool.control_api import apply_node_params, params_view
+from cloud_pool.control_api import ReloadPlan, apply_node_params, params_view, plan_reload
 from cloud_pool.fleet import group_key
 from cloud_pool.ipc import (
     Configure,
@@ -989,6 +989,16 @@ class Front:
         updated = apply_node_params(state.config, params)
         self.core.set_config(state.node_id, updated)
         return {"node": state.node_id, "params": params_view(updated)}
+
+    def reload(self, new: CloudConfig) -> ReloadPlan:
+        """SIGHUP: apply a reloaded file's node settings (:func:`plan_reload`); the plan."""
+        running = {node_id: node.config for node_id, node in self.core.nodes.items()}
+        plan = plan_reload(self.config, running, new)
+        for node_id, config in plan.nodes.items():
+            self.core.set_config(node_id, config)
+        if plan.nodes:
+            self.schedule_flush()
+        return plan
 
     def drain(self) -> int:
         """``dpccs-ctl drain``: no new binds; returns how many nodes stay bound."""
