@@ -69,3 +69,10 @@ def test_verify_does_complain_about_a_broken_unit(tmp_path: Path) -> None:
     copy = _local_copy("dpccs-edge.service", "dpccs-edge", tmp_path)
     copy.write_text(copy.read_text().replace("[Service]\n", "[Service]\nWatchdogSecs=2s\n"))
     assert "WatchdogSecs" in _verify(tool, copy).stderr
+
+
+@pytest.mark.parametrize("name", sorted(UNITS))
+def test_reload_sends_sighup_to_the_main_process(name: str) -> None:
+    # Both daemons take SIGHUP as reload (tests/test_cloud_reload.py, test_edge_daemon.py).
+    text = (REPO / "systemd" / name).read_text()
+    assert "\nExecReload=/bin/kill -HUP $MAINPID\n" in text
