@@ -3,8 +3,8 @@
 Three layers, each pure and sans-I/O (``now`` is float seconds on the caller's
 monotonic clock, never read here):
 
-* :class:`TokenBucket` and :class:`SourceLimiter` bound how much
-  *unauthenticated* traffic is even authenticated.
+* :class:`SourceLimiter` (a :class:`~common.ratelimit.TokenBucket` per hashed
+  source) bounds how much *unauthenticated* traffic is even authenticated.
 * :class:`BindTable` maps the NAT-mapped tuple to the node and back. Only the
   front's authenticated path calls it, so unauthenticated traffic cannot
   allocate in it.
@@ -47,45 +47,10 @@ from common.protocol import (
     peek_key_id,
     seal,
 )
+from common.ratelimit import TokenBucket
 from common.replay import ReplayWindow, SendCounter
 
 # --- unauthenticated-traffic limiter ---------------------------------------------
-
-
-class TokenBucket:
-    """A token bucket; starts full.
-
-    Parameters
-    ----------
-    rate
-        Tokens added per second.
-    burst
-        Capacity.
-    """
-
-    __slots__ = ("_stamp", "_tokens", "burst", "rate")
-
-    def __init__(self, rate: float, burst: float) -> None:
-        if not (rate >= 0 and burst >= 1):
-            raise ValueError(f"token bucket needs rate >= 0 and burst >= 1, got {rate}, {burst}")
-        self.rate = rate
-        self.burst = burst
-        self._tokens = burst
-        self._stamp: float | None = None
-
-    def take(self, now: float, cost: float = 1.0) -> bool:
-        """Spend ``cost`` tokens if there are enough.
-
-        ``now`` going backwards adds nothing (it does not refund either).
-        """
-        if self._stamp is not None and now > self._stamp:
-            self._tokens = min(self.burst, self._tokens + (now - self._stamp) * self.rate)
-        if self._stamp is None or now > self._stamp:
-            self._stamp = now
-        if self._tokens >= cost:
-            self._tokens -= cost
-            return True
-        return False
 
 
 class SourceLimiter:

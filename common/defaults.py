@@ -31,6 +31,11 @@ UNAUTH_BURST: Final = 40.0
 #: Buckets of that limiter: a fixed array indexed by the source's hash, so a
 #: flood of spoofed tuples allocates nothing.
 UNAUTH_LIMITER_SLOTS: Final = 1024
+#: Edge: token bucket of the downlink datagrams other than CONTROLs that are
+#: authenticated (BIND_REPLY, KEEPALIVE, REJECT, GOODBYE): a cloud that lost the
+#: bind REJECTs each sample (50/s at Ts = 20 ms), a flood must not buy more HMACs.
+DOWNLINK_VERIFY_RATE_PER_S: Final = 100.0
+DOWNLINK_VERIFY_BURST: Final = 20.0
 #: How long the cloud keeps the data of a node whose bind expired (quick resume).
 SILENT_NODE_RETENTION_S: Final = 3600.0
 #: The cloud pool's operator API socket (systemd's RuntimeDirectory=dpccs).

@@ -568,6 +568,28 @@ def peek_key_id(datagram: bytes) -> int | Drop:
     return checked if isinstance(checked, Drop) else checked[2]
 
 
+def peek_header(datagram: bytes) -> tuple[int, int, int, int] | Drop:
+    """Check a datagram's structure (no auth): its (type, direction, key id, counter).
+
+    The cheap part done before any HMAC, so that a receiver can drop garbage,
+    replays and (for a CONTROL) answers to no sample of its own for free.
+    """
+    checked = _check_header(datagram)
+    return checked if isinstance(checked, Drop) else checked[:4]
+
+
+def peek_control_echo(datagram: bytes) -> tuple[int, int]:
+    """The echoed ``(k, t_edge_send_ns)`` of a CONTROL, unauthenticated.
+
+    Call only on a datagram :func:`peek_header` found to be a CONTROL.
+    """
+    k, t_send = _CONTROL_ECHO.unpack_from(datagram, HEADER_LEN)
+    return k, t_send
+
+
+_CONTROL_ECHO = struct.Struct("!QQ")  # the first two fields of _CONTROL_HEAD
+
+
 def open_datagram(datagram: bytes, keys: Mapping[int, TagKey], expect: Direction) -> Packet | Drop:
     """Parse and authenticate a datagram. Never raises.
 

@@ -12,7 +12,14 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from common.defaults import HELLO_INTERVAL_S, HELLO_RETRY_MAX_S, HELLO_RETRY_S, REPLAY_WINDOW
+from common.defaults import (
+    DOWNLINK_VERIFY_BURST,
+    DOWNLINK_VERIFY_RATE_PER_S,
+    HELLO_INTERVAL_S,
+    HELLO_RETRY_MAX_S,
+    HELLO_RETRY_S,
+    REPLAY_WINDOW,
+)
 from common.protocol import (
     BindReply,
     Control,
@@ -22,17 +29,27 @@ from common.protocol import (
     Goodbye,
     Hello,
     Keepalive,
+    MsgType,
     NetTuple,
     Reject,
     RejectReason,
     Sample,
     TagKey,
     open_datagram,
+    peek_control_echo,
+    peek_header,
     seal,
 )
+from common.ratelimit import TokenBucket
 from common.replay import ReplayWindow, SendCounter
 
 _NEVER = float("inf")
+_DOWN = int(Direction.DOWN)
+_CONTROL = int(MsgType.CONTROL)
+#: CONTROLs echoing one sample that are authenticated at most: the cloud sends
+#: one (a copy of it is a replay, dropped before the HMAC); the second try keeps
+#: one forgery that copied the echo from locking the cloud's answer out.
+ECHO_TRIES = 2
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +134,17 @@ class EdgeSession:
         echo the ``k`` and send time of one of them, so a sequence replayed
         from an earlier process or answering a long-gone sample is dropped
         (``STALE``).
+    verify_rate_per_s, verify_burst
+        Token bucket of the datagrams other than CONTROLs that are authenticated;
+        beyond it they are dropped (``RATE_LIMITED``) before the HMAC.
+
+    Before any HMAC, a datagram must pass the cheap checks: its header, our key
+    id, a counter the replay window would take and, for a CONTROL, the echo of
+    one of our recent samples (a time in nanoseconds nobody off the path can
+    guess) that has not used its :data:`ECHO_TRIES` yet. Other types spend a
+    token. A flood from the cloud's own address, however fast, thus costs at
+    most ``ECHO_TRIES`` HMACs per sample sent plus the bucket's rate, and
+    cannot push the cloud's answers out: they are never queued behind it.
     """
 
     __slots__ = (
@@ -143,6 +171,8 @@ class EdgeSession:
         "_retry_at",
         "_retry_max",
         "_started",
+        "_tries",
+        "_verify",
         "_window",
     )
 
@@ -162,6 +192,8 @@ class EdgeSession:
         retry_max_s: float = HELLO_RETRY_MAX_S,
         replay_window: int = REPLAY_WINDOW,
         echo_window: int = REPLAY_WINDOW,
+        verify_rate_per_s: float = DOWNLINK_VERIFY_RATE_PER_S,
+        verify_burst: float = DOWNLINK_VERIFY_BURST,
     ) -> None:
         if not (hello_interval_s > 0 and 0 < retry_s <= retry_max_s):
             raise ValueError(
@@ -182,6 +214,8 @@ class EdgeSession:
         self._window = ReplayWindow(replay_window)
         self._echo_k = [-1] * echo_window
         self._echo_t = [0] * echo_window
+        self._tries = [0] * echo_window  # HMACs spent on CONTROLs echoing each sample
+        self._verify = TokenBucket(verify_rate_per_s, verify_burst)
         self._hello_interval = hello_interval_s
         self._refresh_interval = hello_interval_s
         self._retry = retry_s
@@ -292,6 +326,7 @@ class EdgeSession:
         slot = msg.k % len(self._echo_k)
         self._echo_k[slot] = msg.k
         self._echo_t[slot] = msg.t_send_ns
+        self._tries[slot] = 0
         if self._retry_at is None:
             self._retry_at = now + self._backoff
         return self._seal(msg)
@@ -308,16 +343,34 @@ class EdgeSession:
         # The daemon passes the tuple it was given for its connected socket: identity first.
         if source is not self._cloud and source != self._cloud:
             return self._drop(DropReason.WRONG_PEER)
+        # The cheap checks, before any HMAC (see the class's notes).
+        head = peek_header(datagram)
+        if isinstance(head, Drop):
+            return self._drop(head.reason)
+        msg_type, direction, key_id, counter = head
+        if direction != _DOWN:
+            return self._drop(DropReason.BAD_DIRECTION)
+        if key_id != self._key_id:
+            return self._drop(DropReason.UNKNOWN_KEY)
+        if not self._window.check(counter):
+            return self._drop(DropReason.REPLAYED)
+        if msg_type == _CONTROL:
+            k, t_send = peek_control_echo(datagram)
+            slot = k % len(self._echo_k)
+            if self._echo_k[slot] != k or self._echo_t[slot] != t_send:
+                return self._drop(DropReason.STALE)
+            if self._tries[slot] >= ECHO_TRIES:
+                return self._drop(DropReason.RATE_LIMITED)
+            self._tries[slot] += 1
+        elif not self._verify.take(now):
+            return self._drop(DropReason.RATE_LIMITED)
         opened = open_datagram(datagram, self._keys, Direction.DOWN)
         if isinstance(opened, Drop):
             return self._drop(opened.reason)
         if not self._window.accept(opened.counter):
             return self._drop(DropReason.REPLAYED)
         msg = opened.message
-        if type(msg) is Control:
-            slot = msg.k % len(self._echo_k)
-            if self._echo_k[slot] != msg.k or self._echo_t[slot] != msg.t_edge_send_ns:
-                return self._drop(DropReason.STALE)
+        if type(msg) is Control:  # its echo was checked before the HMAC
             self._heard(now)
             return [ControlReceived(msg, opened.counter)]
         if type(msg) is BindReply:

@@ -33,6 +33,7 @@ ever queued: a sample the socket's buffer cannot take is dropped and counted
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import select
 import socket
@@ -44,8 +45,12 @@ from common.protocol import NetTuple
 
 #: Largest datagram read whole from the cloud (the protocol's are at most 1200 bytes).
 RECEIVE_BYTES = 4096
-#: Datagrams read per tick at most: a flood cannot hold the tick up for longer than this.
-RECEIVE_BATCH = 64
+#: Datagrams read per tick at most: a flood cannot hold the tick up for longer than
+#: this. Above what the socket's default receive buffer holds (about 300 small
+#: datagrams), so every tick empties it: the cloud's answer is never left queued
+#: behind a flood (the session drops the flood before any HMAC), and what the
+#: buffer cannot take the kernel drops and counts (``kernel_drops``).
+RECEIVE_BATCH = 512
 # Python's socket module names neither option. The values are asm-generic's (x86,
 # ARM, RISC-V, PowerPC, s390: every architecture Debian runs on a small board).
 _SO_TIMESTAMPNS_NEW = 64  # struct __kernel_timespec: two int64, whatever the word size
@@ -54,7 +59,9 @@ _STAMP_FORMATS = {
     _SO_TIMESTAMPNS_NEW: struct.Struct("=qq"),
     _SO_TIMESTAMPNS_OLD: struct.Struct("@ll"),  # native: a C long is the word size
 }
-_ANCILLARY_BYTES = socket.CMSG_SPACE(16)
+_SO_RXQ_OVFL = 40  # the receive queue's drop count, with each datagram (uint32)
+_OVERFLOW = struct.Struct("=I")
+_ANCILLARY_BYTES = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(_OVERFLOW.size)
 _NS = 1_000_000_000
 _MSG_TRUNC = int(socket.MSG_TRUNC)  # a plain int: IntFlag's & runs in Python
 
@@ -80,6 +87,7 @@ class UplinkCounters:
     dropped: int = 0  # not sent: the socket's buffer was full (nothing is queued)
     unstamped: int = 0  # received without the kernel's timestamp (taken as arrived at the read)
     truncated: int = 0  # longer than RECEIVE_BYTES: not from our cloud, dropped
+    kernel_drops: int = 0  # dropped by the kernel, the receive buffer full (as of the last read)
 
 
 class Uplink:
@@ -134,6 +142,8 @@ class Uplink:
             raise
         self._sock = sock
         self._stamp = _enable_stamps(sock)
+        with contextlib.suppress(OSError):  # Linux 2.6.33 and later
+            sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
         # Asked before each read: an empty socket then costs no BlockingIOError.
         self._ready = select.poll()
         self._ready.register(sock.fileno(), select.POLLIN)
@@ -187,15 +197,21 @@ class Uplink:
                 counters.truncated += 1
                 continue
             counters.received += 1
-            arrival = now_ns
+            arrival = -1
             for level, kind, payload in ancillary:
-                if level == socket.SOL_SOCKET and stamp is not None and kind == stamp[0]:
+                if level != socket.SOL_SOCKET:
+                    continue
+                if stamp is not None and kind == stamp[0]:
                     seconds, nanoseconds = stamp[1].unpack_from(payload)
                     age = wall_ns - (seconds * _NS + nanoseconds)
                     arrival = max(since_ns, now_ns - max(age, 0))
-                    break
-            else:
+                elif kind == _SO_RXQ_OVFL:
+                    # The socket's drops before this datagram was queued (sent only
+                    # once there was one).
+                    (counters.kernel_drops,) = _OVERFLOW.unpack_from(payload)
+            if arrival < 0:
                 counters.unstamped += 1
+                arrival = now_ns
             out.append(Datagram(data, arrival))
         return out, error
 

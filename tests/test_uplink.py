@@ -2,14 +2,30 @@
 
 from __future__ import annotations
 
+import random
 import re
 import socket
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
-from common.protocol import NetTuple
+from common.defaults import DOWNLINK_VERIFY_BURST, DOWNLINK_VERIFY_RATE_PER_S
+from common.protocol import (
+    Control,
+    Direction,
+    DropReason,
+    Keepalive,
+    Mode,
+    NetTuple,
+    Sample,
+    Source,
+    TagKey,
+    seal,
+)
+from common.replay import SendCounter
+from common.session import ControlReceived, EdgeSession
 from edge_daemon.uplink import RECEIVE_BATCH, RECEIVE_BYTES, Uplink, UplinkError
 
 LOCAL = NetTuple("127.0.0.1", 0)
@@ -113,15 +129,19 @@ def test_oversized_datagrams_are_dropped_and_a_flood_is_read_in_batches(
     uplink = _uplink(cloud)
     address = (uplink.local.host, uplink.local.port)
     cloud.sendto(bytes(RECEIVE_BYTES + 1), address)
-    for i in range(RECEIVE_BATCH + 3):
+    sent = RECEIVE_BATCH + 3
+    for i in range(sent):
         cloud.sendto(i.to_bytes(2, "big"), address)
     batch = _receive(uplink)
-    assert [int.from_bytes(data, "big") for data, _ in batch] == list(range(RECEIVE_BATCH - 1))
-    assert uplink.counters.truncated == 1
+    assert len(batch) <= RECEIVE_BATCH - 1 and uplink.counters.truncated == 1
     rest = _receive(uplink)  # the next tick takes the rest
-    assert [int.from_bytes(data, "big") for data, _ in rest] == list(
-        range(RECEIVE_BATCH - 1, RECEIVE_BATCH + 3)
-    )
+    got = [int.from_bytes(data, "big") for data, _ in batch + rest]
+    assert got == sorted(got) and len(set(got)) == len(got)
+    # What the socket's buffer could not take, the kernel dropped and counted; the
+    # count rides on the next datagram it queues.
+    cloud.sendto(b"after", address)
+    assert [data for data, _ in _receive(uplink)] == [b"after"]
+    assert len(got) + uplink.counters.kernel_drops == sent
     uplink.close()
 
 
@@ -132,3 +152,96 @@ def test_setup_failures_are_one_line_errors(cloud: socket.socket) -> None:
     taken = cloud.getsockname()
     with pytest.raises(UplinkError, match=re.escape(f"cannot bind local 127.0.0.1:{taken[1]}")):
         Uplink(NetTuple(*taken), "127.0.0.1", 9)
+
+
+def _no_ports() -> int:
+    """The kernel's count of UDP datagrams no socket took (this network namespace)."""
+    lines = Path("/proc/net/snmp").read_text().splitlines()
+    header, values = [line.split() for line in lines if line.startswith("Udp:")]
+    return int(values[header.index("NoPorts")])
+
+
+def test_datagrams_from_other_sources_are_dropped_by_the_kernel(cloud: socket.socket) -> None:
+    uplink = _uplink(cloud)
+    address = (uplink.local.host, uplink.local.port)
+    before = _no_ports()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as spoofer:
+        spoofer.bind(("127.0.0.1", 0))  # the cloud's host, another port
+        for _ in range(100):
+            spoofer.sendto(b"x" * 64, address)
+    cloud.sendto(b"cloud", address)  # queued after all of them
+    assert [data for data, _ in _receive(uplink)] == [b"cloud"]
+    assert uplink.counters.received == 1
+    assert _no_ports() - before >= 100  # counted by the kernel, not by us
+    uplink.close()
+
+
+def test_a_flood_from_the_clouds_own_address_cannot_starve_its_answers(
+    cloud: socket.socket,
+) -> None:
+    """6 kpps (120 a tick at 50 Hz) of forged datagrams from the cloud's tuple:
+    each tick still gets its own CONTROL, and the HMACs spent on the flood are capped."""
+    uplink = _uplink(cloud)
+    address = (uplink.local.host, uplink.local.port)
+    key = bytes(range(32))
+    session = EdgeSession(
+        node_id=1,
+        key_id=1,
+        key=key,
+        cloud=uplink.cloud,
+        internal=uplink.local,
+        sample_period_us=20_000,
+        counter_epoch=1,
+    )
+    session.start(0.0)
+    honest, forger = TagKey(key), TagKey(bytes(32))
+    counter = SendCounter(5)
+    rng = random.Random(1)
+    ticks, flood = 100, 120
+
+    def forged(i: int) -> bytes:
+        # Fresh-looking counters above the cloud's; a CONTROL with a guessed echo, or a
+        # KEEPALIVE (no echo to check), both with a tag under another key.
+        msg: Control | Keepalive = (
+            Control(rng.randrange(1 << 32), rng.randrange(1 << 62), 0, 0, Mode.DDPC, False, 0.2,
+                    (0.0,) * 5)
+            if i % 2
+            else Keepalive(0)
+        )  # fmt: skip
+        return seal(msg, key_id=1, counter=(9 << 32) + i, key=forger, direction=Direction.DOWN)
+
+    junk = [forged(i) for i in range(ticks * flood)]
+    answered_in_tick = 0
+    since = 0
+    for k in range(ticks):
+        now = k * 0.02
+        t_send = 1_000_000_000 + k
+        sample = Sample(k, t_send, 0.0, 0.0, -1, -1, 0, 0, -1, Mode.DDPC, Source.FRESH)
+        session.sample(sample, now)
+        answer = seal(
+            Control(k, t_send, 0, 0, Mode.DDPC, False, 0.2, (0.1,) * 5),
+            key_id=1,
+            counter=counter.next(),
+            key=honest,
+            direction=Direction.DOWN,
+        )
+        burst = junk[k * flood : (k + 1) * flood]
+        burst.insert(rng.randrange(flood), answer)
+        for datagram in burst:
+            cloud.sendto(datagram, address)
+        datagrams, error = uplink.receive(time.monotonic_ns(), time.time_ns(), since)
+        assert error is None
+        for d in datagrams:
+            since = max(since, d.arrival_ns)
+            for event in session.receive(d.data, uplink.cloud, now + 0.01):
+                if isinstance(event, ControlReceived) and event.control.k == k:
+                    answered_in_tick += 1
+    assert answered_in_tick == ticks, (answered_in_tick, session.drops, uplink.counters)
+    drops = session.drops
+    # Every forged CONTROL was dropped before its HMAC (its echo answers no sample of
+    # ours); the KEEPALIVEs spent at most the bucket's tokens on HMACs.
+    assert drops[DropReason.STALE] == ticks * flood // 2
+    tokens = DOWNLINK_VERIFY_BURST + DOWNLINK_VERIFY_RATE_PER_S * ticks * 0.02
+    assert drops[DropReason.BAD_TAG] <= tokens
+    assert drops[DropReason.BAD_TAG] + drops[DropReason.RATE_LIMITED] == ticks * flood // 2
+    uplink.close()
