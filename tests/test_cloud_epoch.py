@@ -36,9 +36,9 @@ def test_a_pool_restarted_after_a_clock_step_and_quickly_is_accepted(tmp_path: P
     path.write_text(path.read_text().replace("[pool]\n", f'[pool]\ncounter_file = "{counter}"\n'))
     edge = Edge(path)
     try:
-        # The previous pool ran while the clock was 5 s ahead: its epoch is stored, and
-        # the edge has seen its counters (a KEEPALIVE of it).
-        ahead = int(time.time()) + 5
+        # The previous pool ran while the clock was an hour ahead (then it stepped back):
+        # its epoch is stored, and the edge has seen its counters (a KEEPALIVE of it).
+        ahead = int(time.time()) + 3600
         counter.write_text(f"{ahead}\n")
         keepalive = seal(
             Keepalive(0),
