@@ -57,10 +57,10 @@ def test_a_pool_restarted_after_a_clock_step_and_quickly_is_accepted(tmp_path: P
                     assert time.monotonic() < deadline, pool.status()
                     time.sleep(0.05)
                 hello_events, controls = edge.bind_and_exchange(5)
+                assert [type(e) for e in hello_events] == [Bound], hello_events
+                assert controls == 5
             assert [type(e) for e in edge.goodbye()] == [CloudGoodbye]
             epochs.append(int(counter.read_text()))
-            assert [type(e) for e in hello_events] == [Bound], hello_events
-            assert controls == 5
         assert epochs == [ahead + 1, ahead + 2, ahead + 3]
     finally:
         edge.close()
