@@ -37,7 +37,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from cloud_pool.control_api import apply_node_params, params_view
+from cloud_pool.control_api import ReloadPlan, apply_node_params, params_view, plan_reload
 from cloud_pool.fleet import group_key
 from cloud_pool.ipc import (
     Configure,
@@ -71,6 +71,7 @@ from common.bind import (
     SourceLimiter,
 )
 from common.config import CloudConfig, NodeConfig
+from common.epoch import advance_epoch_file
 from common.protocol import Control, Goodbye, Mode, NetTuple, RejectReason, Sample
 from telemetry.records import BindEvent, BindKind, ExchangeRecord, ModeSwitch, PoolStats
 
@@ -290,8 +291,8 @@ class FrontCore:
     workers
         Worker processes the nodes are spread over.
     counter_epoch
-        Downlink counter epoch (wall-clock seconds at start): it must grow across
-        restarts of the pool or the edges would drop the new counters as replays.
+        Downlink counter epoch (:mod:`common.epoch`): it must grow across restarts
+        of the pool or the edges would drop the new counters as replays.
     telemetry
         Where records go, or None.
     """
@@ -838,7 +839,12 @@ class Front:
     clock
         Monotonic clock, integer nanoseconds (shared with the workers: system-wide).
     wall
-        Wall clock in seconds (the downlink counter epoch).
+        Wall clock in seconds (the downlink counter epoch, with ``pool.counter_file``).
+
+    Raises
+    ------
+    EpochFileError
+        ``pool.counter_file`` cannot be read or written.
     """
 
     def __init__(
@@ -851,9 +857,8 @@ class Front:
         wall: Callable[[], float] = time.time,
     ) -> None:
         self.config = config
-        self.core = FrontCore(
-            config, workers=workers, counter_epoch=int(wall()), telemetry=telemetry
-        )
+        epoch = advance_epoch_file(config.pool.counter_file, wall(), "pool.counter_file")
+        self.core = FrontCore(config, workers=workers, counter_epoch=epoch, telemetry=telemetry)
         self._clock = clock
         self._transport: asyncio.DatagramTransport | None = None
         self._supervisor: Supervisor | None = None
@@ -1007,6 +1012,16 @@ class Front:
         updated = apply_node_params(state.config, params)
         self.core.set_config(state.node_id, updated)
         return {"node": state.node_id, "params": params_view(updated)}
+
+    def reload(self, new: CloudConfig) -> ReloadPlan:
+        """SIGHUP: apply a reloaded file's node settings (:func:`plan_reload`); the plan."""
+        running = {node_id: node.config for node_id, node in self.core.nodes.items()}
+        plan = plan_reload(self.config, running, new)
+        for node_id, config in plan.nodes.items():
+            self.core.set_config(node_id, config)
+        if plan.nodes:
+            self.schedule_flush()
+        return plan
 
     def drain(self) -> int:
         """``dpccs-ctl drain``: no new binds; returns how many nodes stay bound."""

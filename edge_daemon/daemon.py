@@ -41,19 +41,18 @@ import gc
 import json
 import logging
 import math
-import os
 import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 from common.compensator import Compensator
-from common.config import EdgeConfig
+from common.config import ConfigError, EdgeConfig, changed_keys
+from common.epoch import EpochFileError, advance_epoch_file
 from common.guard import SafetyGuard
 from common.notify import Notifier
 from common.pid import Pid
 from common.protocol import Mode, NetTuple, Source
-from common.replay import EPOCH_MAX
 from common.session import Bound, EdgeSession, Rejected
 from edge_daemon.core import EdgeCore, TickResult
 from edge_daemon.drive import DriveLink, LinkChange, LinkState, SerialConfig
@@ -89,6 +88,10 @@ _NOTABLE_STATUS = (
 )
 
 
+#: Tables of the configuration that SIGHUP applies live; other changes need a restart.
+LIVE_TABLES = frozenset({"fallback"})
+
+
 class StartupError(Exception):
     """The daemon cannot start; the message is one line naming what and why."""
 
@@ -96,11 +99,11 @@ class StartupError(Exception):
 def counter_epoch(path: Path | None, wall_s: float) -> int:
     """The uplink counter epoch of this run (high 32 bits of every counter).
 
-    Without ``path``: the wall clock at start, in whole seconds, which grows
-    across restarts as long as the clock does. With ``path``
+    Without ``path``: the wall clock at start, in whole seconds. With ``path``
     (``session.counter_file``): ``max(stored + 1, wall clock)``, written through
-    (temporary file, fsync, rename) before the first packet, so it grows across
-    restarts even on a board whose clock starts at 1970 after every power cut.
+    before the first packet (:func:`common.epoch.advance_epoch_file`), so it
+    grows across restarts even on a board whose clock starts at 1970 after
+    every power cut.
 
     Raises
     ------
@@ -108,50 +111,10 @@ def counter_epoch(path: Path | None, wall_s: float) -> int:
         The file cannot be read or written, or holds something else than an
         epoch; the message names the file and the key.
     """
-    wall = int(wall_s)
-    if path is None:
-        return wall
-    where = f"{path}: session.counter_file"
     try:
-        text: str | None = path.read_text(encoding="ascii")
-    except FileNotFoundError:
-        text = None  # first start
-    except (OSError, UnicodeDecodeError) as exc:
-        raise StartupError(f"{where}: cannot read: {exc}") from None
-    epoch = wall
-    if text is not None:
-        try:
-            stored = int(text.strip())
-        except ValueError:
-            stored = -1
-        if not 0 <= stored < EPOCH_MAX:
-            raise StartupError(
-                f"{where}: holds {text.strip()[:24]!r}, not an epoch in 0..{EPOCH_MAX - 1}; "
-                "remove the file to start again from the wall clock"
-            )
-        epoch = max(stored + 1, wall)
-    if epoch > EPOCH_MAX:
-        raise StartupError(f"{where}: epoch {epoch} beyond {EPOCH_MAX}")
-    temporary = path.with_name(f".{path.name}.tmp")
-    try:
-        fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            os.write(fd, f"{epoch}\n".encode())
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(temporary, path)
-        directory = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(directory)  # the rename itself must survive a power cut
-        finally:
-            os.close(directory)
-    except OSError as exc:
-        raise StartupError(
-            f"{where}: cannot write: {exc.strerror} (the unit's StateDirectory= "
-            "provides /var/lib/dpccs; elsewhere create the directory first)"
-        ) from None
-    return epoch
+        return advance_epoch_file(path, wall_s, "session.counter_file")
+    except EpochFileError as exc:
+        raise StartupError(str(exc)) from None
 
 
 def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: int) -> EdgeCore:
@@ -196,6 +159,9 @@ class EdgeDaemon:
     diagnostic_stall_s
         If > 0, SIGUSR2 blocks the loop this long (a diagnostic: the watchdog
         pings stop, so systemd restarts the service).
+    reload_config
+        Loads the configuration file again, for SIGHUP (:meth:`reload`); ``None``:
+        SIGHUP only logs that there is nothing to reload.
     """
 
     def __init__(
@@ -204,8 +170,10 @@ class EdgeDaemon:
         *,
         notifier: Notifier | None = None,
         diagnostic_stall_s: float = 0.0,
+        reload_config: Callable[[], EdgeConfig] | None = None,
     ) -> None:
         self._config = config
+        self._reload_config = reload_config
         self._notifier = notifier if notifier is not None else Notifier()
         self._stall_s = diagnostic_stall_s
         self._period_s = config.sample_period_ns / 1e9
@@ -310,6 +278,7 @@ class EdgeDaemon:
             loop.add_signal_handler(signum, self.request_stop, signal.Signals(signum).name)
         loop.add_signal_handler(signal.SIGUSR1, self._dump_stats)
         loop.add_signal_handler(signal.SIGUSR2, self._diagnostic_stall)
+        loop.add_signal_handler(signal.SIGHUP, self.reload)
         _log.info(
             "started: node %d, cloud %s:%d (%s) from %s, drive %s, Ts %g ms, policy %s, "
             "counter epoch %d, %s loop",
@@ -326,6 +295,36 @@ class EdgeDaemon:
         )
         self._notifier.status(f"starting: HELLO sent, waiting for the drive on {serial_cfg.port}")
         _settle_memory()
+
+    def reload(self) -> None:
+        """SIGHUP: read the configuration file again and apply what can change live.
+
+        Live: the :data:`LIVE_TABLES` (the fallback PID's gains and reference: a
+        new PID takes over the old one's integral). Any other key that changed is
+        named in one log line and waits for a restart; a file that does not load
+        is reported and the running configuration kept.
+        """
+        if self._reload_config is None:
+            _log.warning("reload: no configuration file to read again")
+            return
+        try:
+            new = self._reload_config()
+        except ConfigError as exc:
+            _log.error("reload: %s; keeping the running configuration", exc)
+            return
+        changed = changed_keys(self._config, new)
+        live = [k for k in changed if k.partition(".")[0] in LIVE_TABLES]
+        fixed = [k for k in changed if k not in live]
+        core = self._core
+        if live and core is not None:
+            pid = Pid(new.fallback.params(self._limits))
+            pid.reset_to(core.fallback.integral)
+            core.fallback = pid
+            core.reference = new.fallback.reference_m
+            self._config = dataclasses.replace(self._config, fallback=new.fallback)
+        if fixed:
+            _log.warning("reload: not applied, restart to change: %s", ", ".join(fixed))
+        _log.info("reload: applied %s", ", ".join(live) or "nothing (no live key changed)")
 
     def request_stop(self, reason: str = "stop requested") -> None:
         """Begin the safe stop (SIGTERM, SIGINT); a second request is ignored."""
@@ -705,7 +704,13 @@ def _loop_name(loop: asyncio.AbstractEventLoop | None) -> str:
     return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"
 
 
-def run(config: EdgeConfig, *, event_loop: str = "auto", diagnostic_stall_s: float = 0.0) -> int:
+def run(
+    config: EdgeConfig,
+    *,
+    event_loop: str = "auto",
+    diagnostic_stall_s: float = 0.0,
+    reload_config: Callable[[], EdgeConfig] | None = None,
+) -> int:
     """Run the daemon on the chosen event loop until it stops; the exit status.
 
     ``event_loop`` is one of :data:`~edge_daemon.eventloop.EVENT_LOOPS`; ``auto``
@@ -724,6 +729,6 @@ def run(config: EdgeConfig, *, event_loop: str = "auto", diagnostic_stall_s: flo
         except ImportError:
             raise StartupError("uvloop is not installed (pip install uvloop)") from None
         factory = uvloop.new_event_loop
-    daemon = EdgeDaemon(config, diagnostic_stall_s=diagnostic_stall_s)
+    daemon = EdgeDaemon(config, diagnostic_stall_s=diagnostic_stall_s, reload_config=reload_config)
     with asyncio.Runner(loop_factory=factory) as runner:
         return runner.run(daemon.run())
