@@ -32,6 +32,8 @@ JSON keys (``--json`` prints one object):
     One object per ``(N, j)`` with keys ``N``, ``j``, ``m``, ``p`` (always 1, 1);
     ``reference``, ``fast``: ``{"median_us", "p99_us", "steps"}`` per step;
     ``speedup_fast_vs_reference``: median reference / median fast, same run;
+    ``batched_gated``: the same with the excitation gate of the shipped nodes
+    (:mod:`cloud_pool.ddpc.selection`), plus ``ratio_to_ungated`` (median, same run);
     ``batched``: ``{"<B>": {"median_us", "p99_us", "steps", "state_mib"}}`` where the times are
     per plant-step (batched step time / B) and ``state_mib`` is the memory of the B Gram matrices,
     ``B (2N(m+p))^2`` floats, the dominant state;
@@ -121,8 +123,10 @@ def bench_single(method: str, n: int, j: int, u: np.ndarray, y: np.ndarray, step
     return summary(time_steps(step, first, steps, warmup=3))
 
 
-def bench_batched(n: int, j: int, b: int, u: np.ndarray, y: np.ndarray, steps: int) -> dict:
-    ctrl = BatchedDdpc(b, n, j)
+def bench_batched(
+    n: int, j: int, b: int, u: np.ndarray, y: np.ndarray, steps: int, gate: int | None = None
+) -> dict:
+    ctrl = BatchedDdpc(b, n, j, gate_max_age=gate)
     # Plant i sees the data shifted by i samples, so the B problems differ.
     shift = np.arange(b) % 97
     first = 2 * n + j - 1
@@ -156,6 +160,10 @@ def bench_factor_floor(n: int, j: int, calls: int) -> dict:
     return summary(time_steps(step, 0, calls, warmup=5))
 
 
+#: The shipped gate's column age (samples): 600 s at Ts = 20 ms, longer than any run here.
+GATE_MAX_AGE = 30_000
+
+
 def run(args: argparse.Namespace) -> dict:
     results = []
     for n, j in args.sizes:
@@ -174,6 +182,10 @@ def run(args: argparse.Namespace) -> dict:
                 np.clip((2e9 if args.quick else 2e10) / work, 5, 200 if args.quick else 500)
             )
             res["batched"][str(b)] = bench_batched(n, j, b, u, y, steps)
+            # The shipped nodes' excitation gate (cloud_pool.ddpc.selection), same data.
+            gated = bench_batched(n, j, b, u, y, steps, gate=GATE_MAX_AGE)
+            gated["ratio_to_ungated"] = gated["median_us"] / res["batched"][str(b)]["median_us"]
+            res["batched_gated"] = {**res.get("batched_gated", {}), str(b): gated}
             print(f"  done N={n} j={j} B={b}", file=sys.stderr)
         at_target = (n, j) == (30, 400)
         big = res["batched"].get("1000")
@@ -210,12 +222,18 @@ def table(report: dict) -> str:
             f" {v['state_mib']:.0f} MiB)"
             for b, v in r["batched"].items()
         )
+        gated = "  ".join(
+            f"B={b}: {v['median_us']:.1f}/{v['p99_us']:.1f} ({v['ratio_to_ungated']:.2f}x ungated)"
+            for b, v in r.get("batched_gated", {}).items()
+        )
         ref, fast = r["reference"], r["fast"]
         lines.append(
             f"{r['N']:>3} {r['j']:>4} {ref['median_us']:>8.0f}/{ref['p99_us']:<8.0f}"
             f" {fast['median_us']:>7.1f}/{fast['p99_us']:<7.1f}"
             f" {r['speedup_fast_vs_reference']:>7.1f}x {floor:>6.1f}  {bat}"
         )
+        if gated:
+            lines.append(f"{'':>9} gated (the shipped nodes): {gated}")
     for r in report["results"]:
         for name, ok in r["targets"].items():
             if ok is not None:
