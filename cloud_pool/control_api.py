@@ -19,9 +19,10 @@ A bad request (not JSON, unknown command, wrong argument, a parameter out of
 range) gets an error response and the connection stays usable; nothing an
 operator sends can stop the pool except ``stop``.
 
-``set-params`` checks each key exactly as the configuration file does (the same
-field specs and cross-key rules of :class:`common.config.NodeConfig`), so a value
-the config file would refuse is refused here with the same message.
+``set-params`` and ``set-reference`` go through
+:meth:`common.config.NodeConfig.with_changes`: each key is checked exactly as
+the configuration file does (the same field specs and cross-key rules), so a
+value the config file would refuse is refused here with the same message.
 
 Access: the socket file is created with mode 0600 inside a directory the pool
 owns, and each connection's peer credentials (``SO_PEERCRED``) must be the pool's
@@ -32,7 +33,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import json
 import logging
 import os
@@ -43,7 +43,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
-from common.config import ConfigError, NodeConfig
+from common.config import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -51,9 +51,6 @@ log = logging.getLogger(__name__)
 MAX_LINE = 64 * 1024
 #: Connections served at once; more wait for the kernel's backlog.
 MAX_CLIENTS = 16
-#: Keys ``set-params`` refuses: they identify the node or must match its edge.
-FIXED_KEYS = frozenset({"id", "key_id", "key_file", "sample_period_s"})
-
 _PEERCRED = struct.Struct("3i")  # pid, uid, gid
 
 
@@ -71,68 +68,6 @@ class Operator(Protocol):
     def drain(self) -> int: ...
 
     def request_stop(self) -> None: ...
-
-
-class _Source:
-    """Stands for the configuration file in :class:`ConfigError` messages of ``set-params``."""
-
-    file = Path("set-params")
-
-    def error(self, key: str, problem: str) -> ConfigError:
-        return ConfigError("set-params", key, problem)
-
-
-def _toml_names() -> dict[str, dataclasses.Field[Any]]:
-    out: dict[str, dataclasses.Field[Any]] = {}
-    for f in dataclasses.fields(NodeConfig):
-        if "spec" in f.metadata:
-            out[f.metadata.get("toml") or f.name] = f
-    return out
-
-
-def settable_keys() -> list[str]:
-    """The node keys ``set-params`` accepts (the config file's names)."""
-    return sorted(set(_toml_names()) - FIXED_KEYS)
-
-
-def apply_node_params(node: NodeConfig, params: Mapping[str, object]) -> NodeConfig:
-    """A node's configuration with ``params`` applied, checked as the config file is.
-
-    Parameters
-    ----------
-    node
-        The current configuration.
-    params
-        Config-file key names (``lambda``, ``horizon``, ``pid_kp`` ...) and values.
-
-    Raises
-    ------
-    ConfigError
-        Naming the key and what is allowed; nothing is applied then.
-    """
-    if not params:
-        raise ConfigError("set-params", "", "no key=value given")
-    names = _toml_names()
-    source = _Source()
-    changes: dict[str, object] = {}
-    for key, value in params.items():
-        f = names.get(key)
-        if f is None or key in FIXED_KEYS:
-            why = "cannot change at run time" if key in FIXED_KEYS else "unknown key"
-            allowed = ", ".join(settable_keys())
-            raise ConfigError("set-params", key, f"{why}; allowed keys: {allowed}")
-        # The config module's own field spec: same types, ranges and messages.
-        changes[f.name] = f.metadata["spec"].parse(value, source, key)
-    updated = dataclasses.replace(node, **changes)  # type: ignore[arg-type]
-    for key, problem in updated._check():
-        raise ConfigError("set-params", key, problem)
-    return updated
-
-
-def params_view(node: NodeConfig) -> dict[str, Any]:
-    """A node's settable keys and values, JSON-ready."""
-    names = _toml_names()
-    return {key: getattr(node, names[key].name) for key in settable_keys()}
 
 
 class CommandHandler:

@@ -30,14 +30,12 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import math
 import socket
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
-from cloud_pool.control_api import apply_node_params, params_view
 from cloud_pool.fleet import group_key
 from cloud_pool.ipc import (
     Configure,
@@ -71,6 +69,7 @@ from common.bind import (
     SourceLimiter,
 )
 from common.config import CloudConfig, NodeConfig
+from common.errors import DpccsError
 from common.protocol import Control, Goodbye, Mode, NetTuple, RejectReason, Sample
 from telemetry.records import BindEvent, BindKind, ExchangeRecord, ModeSwitch, PoolStats
 
@@ -91,7 +90,7 @@ POOL_STATS_S = 1.0
 Datagram = tuple[bytes, NetTuple]
 
 
-class CommandError(ValueError):
+class CommandError(DpccsError, ValueError):
     """An operator command that cannot be carried out (the message says why)."""
 
 
@@ -696,14 +695,18 @@ class FrontCore:
         # A dead worker's restart configures the node from the front's state anyway.
 
     def set_reference(self, node_id: object, value: object) -> float:
-        """Change a node's reference; returns the value in use."""
+        """Change a node's reference; returns the value in use.
+
+        Raises
+        ------
+        CommandError
+            No such node.
+        ConfigError
+            ``value`` is not one the config file accepts for ``reference_m``.
+        """
         node = self.node(node_id)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise CommandError(f"reference must be a number, got {value!r}")
-        r = float(value)
-        if not math.isfinite(r):
-            raise CommandError(f"reference must be finite, got {value!r}")
-        node.reconfigure(dataclasses.replace(node.config, reference_m=r))
+        node.reconfigure(node.config.with_changes({"reference_m": value}, origin="set-reference"))
+        r = node.config.reference_m
         self._command(node, pack_command(SetReference(node.node_id, r)))
         return r
 
@@ -1004,9 +1007,9 @@ class Front:
     def set_params(self, node: object, params: Mapping[str, object]) -> dict[str, Any]:
         """``dpccs-ctl set-params``: checked as the config file is, then the node is rebuilt."""
         state = self.core.node(node)
-        updated = apply_node_params(state.config, params)
+        updated = state.config.with_changes(params, origin="set-params")
         self.core.set_config(state.node_id, updated)
-        return {"node": state.node_id, "params": params_view(updated)}
+        return {"node": state.node_id, "params": updated.settings()}
 
     def drain(self) -> int:
         """``dpccs-ctl drain``: no new binds; returns how many nodes stay bound."""

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from common.config import NodeConfig
+from common.errors import DpccsError
 from common.protocol import MAX_HORIZON, Mode
 
 _U32 = struct.Struct("!I")
@@ -68,7 +69,7 @@ _EVENT = struct.Struct("!BIQBBd")
 MAX_HISTORY = 1 << 20
 
 
-class IpcError(ValueError):
+class IpcError(DpccsError, ValueError):
     """A batch that does not follow the layouts above."""
 
 

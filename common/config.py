@@ -1,9 +1,9 @@
 """Configuration files of the edge daemon and the cloud pool (TOML, stdlib only).
 
-The schema is the dataclasses below: each TOML key is a dataclass field whose
-metadata holds a field spec (type, allowed range, meaning). One generic reader,
-:func:`_build`, walks a TOML table against a dataclass, so every key is checked
-the same way:
+The schema is the dataclasses below, read by the schema engine
+(:mod:`common.schema`): each TOML key is a dataclass field whose metadata holds
+a field spec (type, allowed range, meaning), so every key is checked the same
+way:
 
 * an unknown key, a wrong type, an out-of-range value or a missing required
   key raises one :class:`ConfigError` naming the file, the dotted key
@@ -11,7 +11,9 @@ the same way:
   is allowed;
 * paths are relative to the directory of the configuration file;
 * secrets live in key files (see :func:`load_key`), read when the
-  configuration is loaded so a bad key stops the daemon at start.
+  configuration is loaded so a bad key stops the daemon at start;
+* a running node's settings change through :meth:`NodeConfig.with_changes`,
+  checked by the same specs and rules as the file.
 
 :func:`reference_markdown` renders the same specs as the key reference of
 ``docs/configuration.md`` (a test keeps the two identical).
@@ -19,15 +21,11 @@ the same way:
 
 from __future__ import annotations
 
-import abc
-import ipaddress
 import math
 import os
-import re
 import stat
-import tomllib
-from collections.abc import Callable, Iterator
-from dataclasses import MISSING, dataclass, field, fields
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -36,9 +34,36 @@ from common.compensator import ActuatorLimits, CompensatorPolicy
 from common.guard import GuardParams
 from common.pid import PidParams
 from common.protocol import MAX_HORIZON, check_horizon
+from common.schema import (
+    Address,
+    Bool,
+    EnumOf,
+    FilePath,
+    Float,
+    Host,
+    Int,
+    OneOf,
+    Source,
+    Spec,
+    Str,
+    Table,
+    Tables,
+    Url,
+    apply_changes,
+    build,
+    keys_of,
+    load_toml,
+    meta,
+    reference_rows,
+)
+
+# Raised by every loader and checker here; it lives with the engine that raises it.
+from common.schema import ConfigError as ConfigError
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
+
+_D = TypeVar("_D", bound="DataclassInstance")
 
 #: Shortest accepted key, 16 bytes (128 bits). RFC 2104 advises at least the hash
 #: length (32 bytes for SHA-256); the examples and docs make 32-byte keys.
@@ -47,28 +72,12 @@ MIN_KEY_BYTES = 16
 MAX_KEY_BYTES = 64
 CONTROL_SOCKET = Path(defaults.CONTROL_SOCKET)
 
+#: Keys of a node that :meth:`NodeConfig.with_changes` refuses: they identify the
+#: node or must match its edge's.
+FIXED_NODE_KEYS = frozenset({"id", "key_id", "key_file", "sample_period_s"})
+
 _U32 = 0xFFFF_FFFF
 _MAX_KEY_FILE = 4096
-
-
-class ConfigError(ValueError):
-    """A configuration or key file is unusable.
-
-    Attributes
-    ----------
-    file
-        The file at fault.
-    key
-        Dotted key inside it (``nodes[2].horizon``), empty for the whole file.
-    problem
-        What is wrong and what is allowed.
-    """
-
-    def __init__(self, file: str | os.PathLike[str], key: str, problem: str) -> None:
-        self.file = os.fspath(file)
-        self.key = key
-        self.problem = problem
-        super().__init__(f"{self.file}: {key}: {problem}" if key else f"{self.file}: {problem}")
 
 
 # --- key files -------------------------------------------------------------------
@@ -141,328 +150,25 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
     return secret
 
 
-# --- field specs -------------------------------------------------------------------
+# --- key file spec ---------------------------------------------------------------
 
 
 @dataclass(frozen=True, slots=True)
-class _Ctx:
-    """Where a value comes from: the file (for messages) and its directory (for paths)."""
-
-    file: Path
-
-    def error(self, key: str, problem: str) -> ConfigError:
-        return ConfigError(self.file, key, problem)
-
-
-def _kind(value: object) -> str:
-    """How a TOML value is named in messages: its TOML type, and the value if scalar."""
-    scalars: dict[type, str] = {bool: "boolean", int: "integer", float: "number", str: "string"}
-    name = scalars.get(type(value))
-    if name is not None:
-        return f"{name} {value!r}"
-    compound: dict[type, str] = {dict: "table", list: "array"}
-    return compound.get(type(value), type(value).__name__)
-
-
-class _Spec(abc.ABC):
-    """A field spec: checks and converts one TOML value."""
-
-    __slots__ = ()
-
-    @abc.abstractmethod
-    def describe(self) -> str:
-        """Type and allowed range, for messages and the docs."""
-
-    @abc.abstractmethod
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        """The converted value, or raise :class:`ConfigError` naming ``key``."""
-
-    def wrong(self, value: object, ctx: _Ctx, key: str) -> ConfigError:
-        return ctx.error(key, f"got {_kind(value)}; allowed: {self.describe()}")
-
-
-def _interval(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
-    def fmt(x: float) -> str:
-        if math.isinf(x):
-            return "inf" if x > 0 else "-inf"
-        return str(int(x)) if x.is_integer() else f"{x:g}"
-
-    return f"{'(' if lo_open else '['}{fmt(lo)}, {fmt(hi)}{')' if hi_open else ']'}"
-
-
-@dataclass(frozen=True, slots=True)
-class _Int(_Spec):
-    lo: int
-    hi: int
-    check: Callable[[int], None] | None = None  # extra rule raising ValueError with its message
-
-    def describe(self) -> str:
-        return f"integer in [{self.lo}, {self.hi}]"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise self.wrong(value, ctx, key)
-        if self.check is not None:
-            try:
-                self.check(value)
-            except ValueError as err:
-                raise ctx.error(key, str(err)) from None
-        if not self.lo <= value <= self.hi:
-            raise self.wrong(value, ctx, key)
-        return value
-
-
-@dataclass(frozen=True, slots=True)
-class _Float(_Spec):
-    lo: float = -math.inf
-    hi: float = math.inf
-    lo_open: bool = False
-    hi_open: bool = False
-    allow_inf: bool = False  # +inf passes (only with hi = inf): "no limit"
-    text: str = ""  # how the range is shown, when the bounds print badly (multiples of pi)
-
-    def describe(self) -> str:
-        if self.text:
-            return self.text
-        if self.lo == -math.inf and self.hi == math.inf and not self.allow_inf:
-            return "finite number"
-        hi_open = self.hi_open or (self.hi == math.inf and not self.allow_inf)
-        return "number in " + _interval(self.lo, self.hi, self.lo_open, hi_open)
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, int | float) or isinstance(value, bool):
-            raise self.wrong(value, ctx, key)
-        x = float(value)
-        finite_ok = math.isfinite(x) or (self.allow_inf and x == self.hi == math.inf)
-        above = x > self.lo or (x == self.lo and not self.lo_open)
-        below = x < self.hi or (x == self.hi and not self.hi_open)
-        if not (finite_ok and above and below):  # NaN fails every comparison
-            raise self.wrong(value, ctx, key)
-        return x
-
-
-@dataclass(frozen=True, slots=True)
-class _Bool(_Spec):
-    def describe(self) -> str:
-        return "boolean"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, bool):
-            raise self.wrong(value, ctx, key)
-        return value
-
-
-@dataclass(frozen=True, slots=True)
-class _Str(_Spec):
-    def describe(self) -> str:
-        return "non-empty string"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, str) or value == "" or "\0" in value:
-            raise self.wrong(value, ctx, key)
-        return value
-
-
-@dataclass(frozen=True, slots=True)
-class _Url(_Spec):
-    """A URL with a scheme, or "" for none."""
-
-    def describe(self) -> str:
-        return 'URL with a scheme (e.g. "rerun+http://127.0.0.1:9876/proxy"), "" for none'
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, str):
-            raise self.wrong(value, ctx, key)
-        if value == "":
-            return None
-        if re.fullmatch(r"[A-Za-z][A-Za-z0-9+.-]*://\S+", value) is None:
-            raise self.wrong(value, ctx, key)
-        return value
-
-
-@dataclass(frozen=True, slots=True)
-class _Address(_Spec):
-    """A literal IP address (bind addresses: no name resolution at start)."""
-
-    def describe(self) -> str:
-        return "IPv4 or IPv6 address"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, str):
-            raise self.wrong(value, ctx, key)
-        try:
-            ipaddress.ip_address(value)
-        except ValueError:
-            raise self.wrong(value, ctx, key) from None
-        return value
-
-
-_HOSTNAME = r"(?=.{1,253}\Z)([A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?\.?)+"
-
-
-@dataclass(frozen=True, slots=True)
-class _Host(_Spec):
-    """An IP address or a DNS host name."""
-
-    def describe(self) -> str:
-        return "IP address or DNS host name"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, str):
-            raise self.wrong(value, ctx, key)
-        try:
-            ipaddress.ip_address(value)
-        except ValueError:
-            if re.fullmatch(_HOSTNAME, value) is None:
-                raise self.wrong(value, ctx, key) from None
-        return value
-
-
-@dataclass(frozen=True, slots=True)
-class _OneOf(_Spec):
-    choices: tuple[int | float | str, ...]
-
-    def describe(self) -> str:
-        return "one of " + ", ".join(
-            f'"{c}"' if isinstance(c, str) else f"{c:g}" for c in self.choices
-        )
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        for choice in self.choices:
-            # Same type, or an integer where a float is listed (`stopbits = 1`); a bool
-            # never passes for a number although Python has `True == 1`.
-            same_type = type(value) is type(choice) or (
-                type(value) is int and type(choice) is float
-            )
-            if same_type and value == choice:
-                return choice
-        raise self.wrong(value, ctx, key)
-
-
-@dataclass(frozen=True, slots=True)
-class _Policy(_Spec):
-    def describe(self) -> str:
-        return "one of " + ", ".join(f'"{p.value}"' for p in CompensatorPolicy)
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        try:
-            return CompensatorPolicy(value)
-        except ValueError:
-            raise self.wrong(value, ctx, key) from None
-
-
-@dataclass(frozen=True, slots=True)
-class _Path(_Spec):
-    """A file path, relative to the configuration file's directory."""
-
-    optional: bool = False  # "" means none
-
-    def describe(self) -> str:
-        return 'path ("" for none)' if self.optional else "path"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, str) or (value == "" and not self.optional) or "\0" in value:
-            raise self.wrong(value, ctx, key)
-        if value == "":
-            return None
-        return ctx.file.parent / Path(value).expanduser()
-
-
-@dataclass(frozen=True, slots=True)
-class _Key(_Spec):
+class _Key(Spec):
     """A key file path; the key is read and checked with :func:`load_key`."""
 
     def describe(self) -> str:
         return "path of a key file (hex, mode 0600)"
 
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
+    def parse(self, value: object, source: Source, key: str) -> object:
         if not isinstance(value, str) or value == "":
-            raise self.wrong(value, ctx, key)
-        path = _Path().parse(value, ctx, key)
+            raise self.wrong(value, source, key)
+        path = FilePath().parse(value, source, key)
         assert isinstance(path, Path)
         try:
             return KeyFile(path, load_key(path))
         except ConfigError as err:
-            raise ctx.error(key, f"{err.file}: {err.problem}") from None
-
-
-@dataclass(frozen=True, slots=True)
-class _Table(_Spec):
-    cls: type[DataclassInstance]
-
-    def describe(self) -> str:
-        return "table"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        return _build(self.cls, value, ctx, key)
-
-
-@dataclass(frozen=True, slots=True)
-class _Tables(_Spec):
-    cls: type[DataclassInstance]
-    min_len: int = 1
-
-    def describe(self) -> str:
-        return f"array of at least {self.min_len} tables"
-
-    def parse(self, value: object, ctx: _Ctx, key: str) -> object:
-        if not isinstance(value, list) or len(value) < self.min_len:
-            raise self.wrong(value, ctx, key)
-        return tuple(_build(self.cls, item, ctx, f"{key}[{i}]") for i, item in enumerate(value))
-
-
-def _meta(spec: _Spec, doc: str, *, toml: str | None = None) -> dict[str, object]:
-    """Field metadata declaring a TOML key: its spec, its meaning, its name if not the field's."""
-    return {"spec": spec, "doc": doc, "toml": toml}
-
-
-def _toml_name(f: Any) -> str:
-    name = f.metadata.get("toml") or f.name
-    assert isinstance(name, str)
-    return name
-
-
-def _join(where: str, name: str) -> str:
-    return f"{where}.{name}" if where else name
-
-
-_D = TypeVar("_D", bound="DataclassInstance")
-
-
-def _build(cls: type[_D], table: object, ctx: _Ctx, where: str) -> _D:
-    """Read one TOML table into the dataclass ``cls``, checking every key."""
-    if not isinstance(table, dict):
-        raise ctx.error(where or "(top level)", f"got {_kind(table)}; allowed: table")
-    specs = [f for f in fields(cls) if "spec" in f.metadata]
-    names = {_toml_name(f): f for f in specs}
-    unknown = sorted(set(table) - set(names))
-    if unknown:
-        raise ctx.error(
-            _join(where, unknown[0]), f"unknown key; allowed keys: {', '.join(sorted(names))}"
-        )
-    values: dict[str, object] = {}
-    for name, f in names.items():
-        spec = f.metadata["spec"]
-        assert isinstance(spec, _Spec)
-        dotted = _join(where, name)
-        if name in table:
-            values[f.name] = spec.parse(table[name], ctx, dotted)
-        elif f.default is MISSING:
-            if isinstance(spec, _Table) and not _required_keys(spec.cls):
-                values[f.name] = spec.parse({}, ctx, dotted)
-            else:
-                raise ctx.error(dotted, f"required key missing; allowed: {spec.describe()}")
-    obj = cls(**values)
-    # Checks across keys: a schema class may define `_check` yielding (key, problem).
-    check: Callable[[], Iterator[tuple[str, str]]] | None = getattr(obj, "_check", None)
-    first = None if check is None else next(check(), None)
-    if first is not None:
-        raise ctx.error(_join(where, first[0]), first[1])
-    return obj
-
-
-def _required_keys(cls: type[DataclassInstance]) -> list[str]:
-    return [_toml_name(f) for f in fields(cls) if "spec" in f.metadata and f.default is MISSING]
+            raise source.error(key, f"{err.file}: {err.problem}") from None
 
 
 def _check_order(lo_key: str, lo: float, hi_key: str, hi: float) -> Iterator[tuple[str, str]]:
@@ -485,14 +191,14 @@ def _ns(seconds: float) -> int:
 
 # --- shared pieces -------------------------------------------------------------------
 
-_PORT = _Int(1, 65535)
-_ID = _Int(0, _U32)
-_PERIOD = _Float(0.001, 10.0)
-_GAIN = _Float(0.0, 1e6)  # non-negative, as common.pid.PidParams requires
-_ANGLE = _Float(-math.pi, math.pi, text="number in [-π, π]")
-_DITHER = _Float(0.0, math.pi, text="number in [0, π]")
-_FILTER_N = _Float(0.0, 1000.0, lo_open=True)
-_REFERENCE = _Float()
+_PORT = Int(1, 65535)
+_ID = Int(0, _U32)
+_PERIOD = Float(0.001, 10.0)
+_GAIN = Float(0.0, 1e6)  # non-negative, as common.pid.PidParams requires
+_ANGLE = Float(-math.pi, math.pi, text="number in [-π, π]")
+_DITHER = Float(0.0, math.pi, text="number in [0, π]")
+_FILTER_N = Float(0.0, 1000.0, lo_open=True)
+_REFERENCE = Float()
 
 
 # --- edge ------------------------------------------------------------------------------
@@ -503,9 +209,9 @@ class CloudEndpoint:
     """``[cloud]``: where the cloud pool listens."""
 
     host: str = field(
-        metadata=_meta(_Host(), "Cloud pool address or host name (resolved once at start).")
+        metadata=meta(Host(), "Cloud pool address or host name (resolved once at start).")
     )
-    port: int = field(metadata=_meta(_PORT, "Cloud pool UDP port."))
+    port: int = field(metadata=meta(_PORT, "Cloud pool UDP port."))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -514,10 +220,10 @@ class LocalBind:
 
     host: str = field(
         default="0.0.0.0",
-        metadata=_meta(_Address(), 'Local address to bind; "0.0.0.0" or "::" = any.'),
+        metadata=meta(Address(), 'Local address to bind; "0.0.0.0" or "::" = any.'),
     )
     port: int = field(
-        default=0, metadata=_meta(_Int(0, 65535), "Local UDP port; 0 = any (chosen by the kernel).")
+        default=0, metadata=meta(Int(0, 65535), "Local UDP port; 0 = any (chosen by the kernel).")
     )
 
 
@@ -529,33 +235,29 @@ class SerialConfig:
     so every accepted file opens there; ``timeout_s`` is the tick's reply deadline.
     """
 
-    port: str = field(metadata=_meta(_Str(), "Serial device of the drive, e.g. /dev/ttyUSB0."))
+    port: str = field(metadata=meta(Str(), "Serial device of the drive, e.g. /dev/ttyUSB0."))
     baudrate: int = field(
         default=115200,
-        metadata=_meta(
-            _OneOf((9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)),
+        metadata=meta(
+            OneOf((9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)),
             "Line speed (bit/s).",
         ),
     )
-    bytesize: int = field(
-        default=8, metadata=_meta(_OneOf((5, 6, 7, 8)), "Data bits per character.")
-    )
+    bytesize: int = field(default=8, metadata=meta(OneOf((5, 6, 7, 8)), "Data bits per character."))
     parity: str = field(
-        default="N", metadata=_meta(_OneOf(("N", "E", "O")), "Parity: none, even, odd.")
+        default="N", metadata=meta(OneOf(("N", "E", "O")), "Parity: none, even, odd.")
     )
-    stopbits: int = field(default=1, metadata=_meta(_OneOf((1, 2)), "Stop bits."))
-    rtscts: bool = field(default=False, metadata=_meta(_Bool(), "RTS/CTS hardware flow control."))
-    xonxoff: bool = field(default=False, metadata=_meta(_Bool(), "XON/XOFF software flow control."))
+    stopbits: int = field(default=1, metadata=meta(OneOf((1, 2)), "Stop bits."))
+    rtscts: bool = field(default=False, metadata=meta(Bool(), "RTS/CTS hardware flow control."))
+    xonxoff: bool = field(default=False, metadata=meta(Bool(), "XON/XOFF software flow control."))
     exclusive: bool = field(
         default=True,
-        metadata=_meta(
-            _Bool(), "Lock the port (flock) so a second daemon cannot interleave frames."
-        ),
+        metadata=meta(Bool(), "Lock the port (flock) so a second daemon cannot interleave frames."),
     )
     timeout_s: float = field(
         default=defaults.SERIAL_TIMEOUT_S,
-        metadata=_meta(
-            _Float(0.0, 1.0, lo_open=True),
+        metadata=meta(
+            Float(0.0, 1.0, lo_open=True),
             "Longest wait for the drive's reply within a tick; below sample_period_s.",
         ),
     )
@@ -565,16 +267,16 @@ class SerialConfig:
 class ActuatorConfig:
     """``[actuator]``: limits every command written to the drive is clamped to."""
 
-    min_rad: float = field(metadata=_meta(_ANGLE, "Lowest gear angle (rad)."))
-    max_rad: float = field(metadata=_meta(_ANGLE, "Highest gear angle (rad); above min_rad."))
+    min_rad: float = field(metadata=meta(_ANGLE, "Lowest gear angle (rad)."))
+    max_rad: float = field(metadata=meta(_ANGLE, "Highest gear angle (rad); above min_rad."))
     safe_rad: float = field(
         default=0.0,
-        metadata=_meta(_ANGLE, "Command when nothing usable is available (NaN, no sequence yet)."),
+        metadata=meta(_ANGLE, "Command when nothing usable is available (NaN, no sequence yet)."),
     )
     max_rate_rad_s: float = field(
         default=math.inf,
-        metadata=_meta(
-            _Float(0.0, math.inf, lo_open=True, allow_inf=True),
+        metadata=meta(
+            Float(0.0, math.inf, lo_open=True, allow_inf=True),
             "Largest command change per second (rad/s); inf = no rate limit.",
         ),
     )
@@ -599,16 +301,16 @@ class CompensatorConfig:
 
     policy: CompensatorPolicy = field(
         default=CompensatorPolicy.ALIGNED,
-        metadata=_meta(
-            _Policy(),
+        metadata=meta(
+            EnumOf(CompensatorPolicy),
             '"aligned": element for the current tick; "paper": tau = [delay/Ts] (Section 3.2); '
             '"off": element 0. All walk along the sequence through losses.',
         ),
     )
     silence_limit_s: float | None = field(
         default=None,
-        metadata=_meta(
-            _Float(0.0, 60.0, lo_open=True),
+        metadata=meta(
+            Float(0.0, 60.0, lo_open=True),
             "Cloud silence after which the edge falls back; omit for the sequence length × Ts. "
             "At least sample_period_s.",
         ),
@@ -619,16 +321,16 @@ class CompensatorConfig:
 class FallbackConfig:
     """``[fallback]``: the edge's local PID, used when the cloud cannot be."""
 
-    kp: float = field(default=defaults.PID_KP, metadata=_meta(_GAIN, "Proportional gain."))
-    ki: float = field(default=defaults.PID_KI, metadata=_meta(_GAIN, "Integral gain."))
-    kd: float = field(default=defaults.PID_KD, metadata=_meta(_GAIN, "Derivative gain."))
+    kp: float = field(default=defaults.PID_KP, metadata=meta(_GAIN, "Proportional gain."))
+    ki: float = field(default=defaults.PID_KI, metadata=meta(_GAIN, "Integral gain."))
+    kd: float = field(default=defaults.PID_KD, metadata=meta(_GAIN, "Derivative gain."))
     derivative_filter_n: float = field(
         default=defaults.PID_DERIVATIVE_FILTER_N,
-        metadata=_meta(_FILTER_N, "Derivative filter N in Kd·s/(1 + s·Kd/(Kp·N))."),
+        metadata=meta(_FILTER_N, "Derivative filter N in Kd·s/(1 + s·Kd/(Kp·N))."),
     )
     reference_m: float = field(
         default=defaults.REFERENCE_M,
-        metadata=_meta(
+        metadata=meta(
             _REFERENCE,
             "Ball position the fallback holds (m) until the first control sequence brings "
             "the cloud's reference.",
@@ -651,65 +353,65 @@ class GuardConfig:
 
     enabled: bool = field(
         default=True,
-        metadata=_meta(_Bool(), "Run the guard; false only for experiments without it."),
+        metadata=meta(Bool(), "Run the guard; false only for experiments without it."),
     )
     low_end_m: float = field(
         default=defaults.GUARD_LOW_END_M,
-        metadata=_meta(_Float(), "Position of the low end stop as the sensor reads it (m)."),
+        metadata=meta(Float(), "Position of the low end stop as the sensor reads it (m)."),
     )
     high_end_m: float = field(
         default=defaults.GUARD_HIGH_END_M,
-        metadata=_meta(_Float(), "Position of the high end stop (m); above low_end_m."),
+        metadata=meta(Float(), "Position of the high end stop (m); above low_end_m."),
     )
     margin_m: float = field(
         default=defaults.GUARD_MARGIN_M,
-        metadata=_meta(
-            _Float(0.0, 10.0), "Closest the worst-case stopping point may come to an end (m)."
+        metadata=meta(
+            Float(0.0, 10.0), "Closest the worst-case stopping point may come to an end (m)."
         ),
     )
     release_margin_m: float = field(
         default=defaults.GUARD_RELEASE_MARGIN_M,
-        metadata=_meta(
-            _Float(0.0, 10.0, lo_open=True),
+        metadata=meta(
+            Float(0.0, 10.0, lo_open=True),
             "The same distance needed to hand back to the cloud (m); above margin_m.",
         ),
     )
     deceleration_m_s2: float = field(
         default=defaults.GUARD_DECELERATION_M_S2,
-        metadata=_meta(
-            _Float(0.0, 100.0, lo_open=True),
+        metadata=meta(
+            Float(0.0, 100.0, lo_open=True),
             "Largest acceleration the beam gives the ball (m/s²): m/(m + J_b/R²)·g·sin(α_max).",
         ),
     )
     reaction_time_s: float = field(
         default=defaults.GUARD_REACTION_TIME_S,
-        metadata=_meta(
-            _Float(0.0, 10.0),
+        metadata=meta(
+            Float(0.0, 10.0),
             "Dead time from reading y to the gear moving: a tick, the drive's round trip, "
             "the servo's lag (s).",
         ),
     )
     turn_time_s: float = field(
         default=defaults.GUARD_TURN_TIME_S,
-        metadata=_meta(
-            _Float(0.0, 10.0), "Time the gear takes from one angle limit to the other (s)."
+        metadata=meta(
+            Float(0.0, 10.0), "Time the gear takes from one angle limit to the other (s)."
         ),
     )
     position_noise_m: float = field(
         default=defaults.GUARD_POSITION_NOISE_M,
-        metadata=_meta(
-            _Float(0.0, 1.0),
+        metadata=meta(
+            Float(0.0, 1.0),
             "Standard deviation of the position sensor, quantisation included (m).",
         ),
     )
     window: int = field(
         default=defaults.GUARD_WINDOW,
-        metadata=_meta(_Int(3, 1000), "Samples of the least-squares velocity estimate."),
+        metadata=meta(Int(3, 1000), "Samples of the least-squares velocity estimate."),
     )
     hold_s: float = field(
         default=defaults.GUARD_HOLD_S,
-        metadata=_meta(
-            _Float(0.0, 600.0),
+        metadata=meta(
+            Float(0.0, 600.0),
             "Least time the local PID keeps the plant after the last unsafe tick (s).",
         ),
     )
@@ -752,27 +454,27 @@ class SessionConfig:
 
     hello_interval_s: float = field(
         default=defaults.HELLO_INTERVAL_S,
-        metadata=_meta(
-            _Float(1.0, 120.0),
+        metadata=meta(
+            Float(1.0, 120.0),
             "HELLO period; inside the cloud's bind lifetime and the 2-minute NAT floor.",
         ),
     )
     hello_retry_s: float = field(
         default=defaults.HELLO_RETRY_S,
-        metadata=_meta(
-            _Float(0.01, 60.0), "HELLO again when no reply came for this long (doubled per retry)."
+        metadata=meta(
+            Float(0.01, 60.0), "HELLO again when no reply came for this long (doubled per retry)."
         ),
     )
     hello_retry_max_s: float = field(
         default=defaults.HELLO_RETRY_MAX_S,
-        metadata=_meta(
-            _Float(0.01, 600.0), "Upper bound of the HELLO retry backoff; at least hello_retry_s."
+        metadata=meta(
+            Float(0.01, 600.0), "Upper bound of the HELLO retry backoff; at least hello_retry_s."
         ),
     )
     counter_file: Path | None = field(
         default=None,
-        metadata=_meta(
-            _Path(optional=True),
+        metadata=meta(
+            FilePath(optional=True),
             "Where the uplink counter epoch is persisted so counters keep increasing "
             'across restarts (replay window); "" = not persisted.',
         ),
@@ -791,24 +493,22 @@ class SessionConfig:
 class EdgeConfig:
     """The edge daemon's configuration file."""
 
-    node_id: int = field(metadata=_meta(_ID, "This plant's node id, as the cloud's [[nodes]] id."))
+    node_id: int = field(metadata=meta(_ID, "This plant's node id, as the cloud's [[nodes]] id."))
     key_id: int = field(
-        metadata=_meta(_ID, "Id of this node's key, as the cloud's [[nodes]] key_id.")
+        metadata=meta(_ID, "Id of this node's key, as the cloud's [[nodes]] key_id.")
     )
-    key_file: KeyFile = field(metadata=_meta(_Key(), "File with this node's key (hex, mode 0600)."))
+    key_file: KeyFile = field(metadata=meta(_Key(), "File with this node's key (hex, mode 0600)."))
     sample_period_s: float = field(
-        default=defaults.SAMPLE_PERIOD_S, metadata=_meta(_PERIOD, "Sample period Ts (s).")
+        default=defaults.SAMPLE_PERIOD_S, metadata=meta(_PERIOD, "Sample period Ts (s).")
     )
-    cloud: CloudEndpoint = field(metadata=_meta(_Table(CloudEndpoint), "The cloud pool."))
-    local: LocalBind = field(metadata=_meta(_Table(LocalBind), "Local socket."))
-    serial: SerialConfig = field(metadata=_meta(_Table(SerialConfig), "Drive link."))
-    actuator: ActuatorConfig = field(metadata=_meta(_Table(ActuatorConfig), "Actuator limits."))
-    compensator: CompensatorConfig = field(
-        metadata=_meta(_Table(CompensatorConfig), "Compensator.")
-    )
-    fallback: FallbackConfig = field(metadata=_meta(_Table(FallbackConfig), "Local fallback PID."))
-    guard: GuardConfig = field(metadata=_meta(_Table(GuardConfig), "Safety guard."))
-    session: SessionConfig = field(metadata=_meta(_Table(SessionConfig), "Session timers."))
+    cloud: CloudEndpoint = field(metadata=meta(Table(CloudEndpoint), "The cloud pool."))
+    local: LocalBind = field(metadata=meta(Table(LocalBind), "Local socket."))
+    serial: SerialConfig = field(metadata=meta(Table(SerialConfig), "Drive link."))
+    actuator: ActuatorConfig = field(metadata=meta(Table(ActuatorConfig), "Actuator limits."))
+    compensator: CompensatorConfig = field(metadata=meta(Table(CompensatorConfig), "Compensator."))
+    fallback: FallbackConfig = field(metadata=meta(Table(FallbackConfig), "Local fallback PID."))
+    guard: GuardConfig = field(metadata=meta(Table(GuardConfig), "Safety guard."))
+    session: SessionConfig = field(metadata=meta(Table(SessionConfig), "Session timers."))
 
     @property
     def sample_period_ns(self) -> int:
@@ -844,9 +544,9 @@ class ListenConfig:
     """``[listen]``: the pool's one UDP socket."""
 
     host: str = field(
-        default="0.0.0.0", metadata=_meta(_Address(), 'Address to bind; "0.0.0.0" or "::" = any.')
+        default="0.0.0.0", metadata=meta(Address(), 'Address to bind; "0.0.0.0" or "::" = any.')
     )
-    port: int = field(metadata=_meta(_PORT, "UDP port the edges send to."))
+    port: int = field(metadata=meta(_PORT, "UDP port the edges send to."))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -854,16 +554,16 @@ class PoolConfig:
     """``[pool]``: worker processes and operator access."""
 
     workers: int = field(
-        default=0, metadata=_meta(_Int(0, 1024), "Worker processes; 0 = one per CPU.")
+        default=0, metadata=meta(Int(0, 1024), "Worker processes; 0 = one per CPU.")
     )
     silent_node_retention_s: float = field(
         default=defaults.SILENT_NODE_RETENTION_S,
-        metadata=_meta(
-            _Float(0.0, 7 * 86400.0), "How long a node's data is kept after its bind expired."
+        metadata=meta(
+            Float(0.0, 7 * 86400.0), "How long a node's data is kept after its bind expired."
         ),
     )
     control_socket: Path = field(
-        default=CONTROL_SOCKET, metadata=_meta(_Path(), "Unix socket of the operator API.")
+        default=CONTROL_SOCKET, metadata=meta(FilePath(), "Unix socket of the operator API.")
     )
 
 
@@ -873,24 +573,24 @@ class BindConfig:
 
     lifetime_s: float = field(
         default=defaults.BIND_LIFETIME_S,
-        metadata=_meta(
-            _Float(1.0, 3600.0), "A bind expires this long after the last authenticated packet."
+        metadata=meta(
+            Float(1.0, 3600.0), "A bind expires this long after the last authenticated packet."
         ),
     )
     max_binds: int = field(
         default=defaults.BIND_TABLE_MAX,
-        metadata=_meta(_Int(1, 1_000_000), "Most binds kept (least recently used evicted)."),
+        metadata=meta(Int(1, 1_000_000), "Most binds kept (least recently used evicted)."),
     )
     unauth_rate_per_s: float = field(
         default=defaults.UNAUTH_RATE_PER_S,
-        metadata=_meta(
-            _Float(0.0, 1e6, lo_open=True),
+        metadata=meta(
+            Float(0.0, 1e6, lo_open=True),
             "Unauthenticated packets checked per second per source tuple.",
         ),
     )
     unauth_burst: float = field(
         default=defaults.UNAUTH_BURST,
-        metadata=_meta(_Float(1.0, 1e6), "Burst of that token bucket (packets)."),
+        metadata=meta(Float(1.0, 1e6), "Burst of that token bucket (packets)."),
     )
 
 
@@ -900,17 +600,15 @@ class TelemetryConfig:
 
     recording: Path | None = field(
         default=None,
-        metadata=_meta(_Path(optional=True), 'Write an .rrd recording here; "" = no recording.'),
+        metadata=meta(FilePath(optional=True), 'Write an .rrd recording here; "" = no recording.'),
     )
     connect_url: str | None = field(
         default=None,
-        metadata=_meta(
-            _Url(), 'Stream to a running Rerun viewer at this URL; "" = do not connect.'
-        ),
+        metadata=meta(Url(), 'Stream to a running Rerun viewer at this URL; "" = do not connect.'),
     )
     serve: bool = field(
         default=False,
-        metadata=_meta(_Bool(), "Serve the recording to viewers (Rerun's web/gRPC server)."),
+        metadata=meta(Bool(), "Serve the recording to viewers (Rerun's web/gRPC server)."),
     )
 
 
@@ -918,65 +616,65 @@ class TelemetryConfig:
 class NodeConfig:
     """``[[nodes]]``: one plant the pool controls."""
 
-    id: int = field(metadata=_meta(_ID, "Node id, as the edge's node_id; unique."))
-    key_id: int = field(metadata=_meta(_ID, "Key id the node signs with; unique."))
-    key_file: KeyFile = field(metadata=_meta(_Key(), "File with the node's key (hex, mode 0600)."))
+    id: int = field(metadata=meta(_ID, "Node id, as the edge's node_id; unique."))
+    key_id: int = field(metadata=meta(_ID, "Key id the node signs with; unique."))
+    key_file: KeyFile = field(metadata=meta(_Key(), "File with the node's key (hex, mode 0600)."))
     sample_period_s: float = field(
         default=defaults.SAMPLE_PERIOD_S,
-        metadata=_meta(_PERIOD, "Sample period Ts (s), as the edge's."),
+        metadata=meta(_PERIOD, "Sample period Ts (s), as the edge's."),
     )
     horizon: int = field(
         default=defaults.HORIZON_N,
-        metadata=_meta(
-            _Int(1, MAX_HORIZON, check=check_horizon),
+        metadata=meta(
+            Int(1, MAX_HORIZON, check=check_horizon),
             "Prediction horizon N (block rows); the control datagram must fit 1200 bytes.",
         ),
     )
     columns: int = field(
         default=defaults.WINDOW_J,
-        metadata=_meta(
-            _Int(1, 100_000),
+        metadata=meta(
+            Int(1, 100_000),
             "Hankel columns j; at least 3·horizon so [Wp; Uf] can have full row rank.",
         ),
     )
     lam: float = field(
         default=defaults.LAMBDA,
-        metadata=_meta(_Float(0.0, 1e6), "Input weight lambda of the cost.", toml="lambda"),
+        metadata=meta(Float(0.0, 1e6), "Input weight lambda of the cost.", toml="lambda"),
     )
     increment_penalty: float = field(
         default=0.0,
-        metadata=_meta(_Float(0.0, 1e6), "Weight on input increments Δu (0 = the paper's cost)."),
+        metadata=meta(Float(0.0, 1e6), "Weight on input increments Δu (0 = the paper's cost)."),
     )
     delay_aware: bool = field(
         default=False,
-        metadata=_meta(
-            _Bool(), "Account for the measured delay in the prediction (beyond the paper)."
+        metadata=meta(
+            Bool(), "Account for the measured delay in the prediction (beyond the paper)."
         ),
     )
     pid_kp: float = field(
-        default=defaults.PID_KP, metadata=_meta(_GAIN, "Bootstrap PID proportional gain.")
+        default=defaults.PID_KP, metadata=meta(_GAIN, "Bootstrap PID proportional gain.")
     )
     pid_ki: float = field(
-        default=defaults.PID_KI, metadata=_meta(_GAIN, "Bootstrap PID integral gain.")
+        default=defaults.PID_KI, metadata=meta(_GAIN, "Bootstrap PID integral gain.")
     )
     pid_kd: float = field(
-        default=defaults.PID_KD, metadata=_meta(_GAIN, "Bootstrap PID derivative gain.")
+        default=defaults.PID_KD, metadata=meta(_GAIN, "Bootstrap PID derivative gain.")
     )
     pid_derivative_filter_n: float = field(
         default=defaults.PID_DERIVATIVE_FILTER_N,
-        metadata=_meta(_FILTER_N, "Bootstrap PID derivative filter N."),
+        metadata=meta(_FILTER_N, "Bootstrap PID derivative filter N."),
     )
     u_min_rad: float = field(
-        metadata=_meta(_ANGLE, "Lowest input the controller may ask for (rad).")
+        metadata=meta(_ANGLE, "Lowest input the controller may ask for (rad).")
     )
-    u_max_rad: float = field(metadata=_meta(_ANGLE, "Highest input (rad); above u_min_rad."))
+    u_max_rad: float = field(metadata=meta(_ANGLE, "Highest input (rad); above u_min_rad."))
     reference_m: float = field(
         default=defaults.REFERENCE_M,
-        metadata=_meta(_REFERENCE, "Reference r for the ball position (m)."),
+        metadata=meta(_REFERENCE, "Reference r for the ball position (m)."),
     )
     dither_rad: float = field(
         default=defaults.BOOTSTRAP_DITHER_RAD,
-        metadata=_meta(
+        metadata=meta(
             _DITHER,
             "Amplitude of the excitation added during PID bootstrap (rad); "
             "below half of u_max_rad − u_min_rad.",
@@ -984,7 +682,7 @@ class NodeConfig:
     )
     ddpc_dither_rad: float = field(
         default=defaults.DDPC_DITHER_RAD,
-        metadata=_meta(
+        metadata=meta(
             _DITHER,
             "Amplitude of the excitation added during DDPC (rad), so the sliding window "
             "stays exciting at rest; below half of u_max_rad − u_min_rad.",
@@ -992,36 +690,36 @@ class NodeConfig:
     )
     ridge: float = field(
         default=defaults.DDPC_RIDGE,
-        metadata=_meta(
-            _Float(0.0, 1.0, lo_open=True),
+        metadata=meta(
+            Float(0.0, 1.0, lo_open=True),
             "Relative ridge of the DDPC least squares, rho = ridge · trace(Z Zᵀ) / rows(Z).",
         ),
     )
     blend_samples: int = field(
         default=defaults.SWITCH_BLEND_SAMPLES,
-        metadata=_meta(
-            _Int(0, 10_000),
+        metadata=meta(
+            Int(0, 10_000),
             "Ticks over which the input moves from the PID's to DDPC's (0: at once).",
         ),
     )
     recheck_every: int = field(
         default=defaults.SWITCH_RECHECK_EVERY,
-        metadata=_meta(
-            _Int(1, 100_000), "Samples between excitation checks while the data are not exciting."
+        metadata=meta(
+            Int(1, 100_000), "Samples between excitation checks while the data are not exciting."
         ),
     )
     max_gap: int = field(
         default=defaults.SWITCH_MAX_GAP,
-        metadata=_meta(
-            _Int(0, 1000),
+        metadata=meta(
+            Int(0, 1000),
             "Longest run of lost samples filled in; a longer one restarts the bootstrap "
             "(or, in DDPC, resumes on the kept predictor).",
         ),
     )
     min_innovation: float = field(
         default=defaults.DDPC_MIN_INNOVATION,
-        metadata=_meta(
-            _Float(0.0, 1.0),
+        metadata=meta(
+            Float(0.0, 1.0),
             "Least excitation of Uf beyond Wp (relative to σmax of [Wp; Uf]) to switch to DDPC.",
         ),
     )
@@ -1030,6 +728,43 @@ class NodeConfig:
     def sample_period_ns(self) -> int:
         """Ts in integer nanoseconds."""
         return _ns(self.sample_period_s)
+
+    def with_changes(self, changes: Mapping[str, object], *, origin: str) -> NodeConfig:
+        """This node's configuration with ``changes`` applied, checked as the file is.
+
+        Parameters
+        ----------
+        changes
+            Config-file key names (``lambda``, ``horizon``, ``reference_m`` ...) and
+            TOML values; not the keys of :data:`FIXED_NODE_KEYS`.
+        origin
+            What the changes come from (``set-params``), named in errors as the
+            file is for a file.
+
+        Returns
+        -------
+        NodeConfig
+            A new configuration; this one is not changed.
+
+        Raises
+        ------
+        ConfigError
+            Naming ``origin``, the key and what is allowed (the same spec and the same
+            rules across keys as the file's); nothing is applied then.
+        """
+        if not changes:
+            raise ConfigError(origin, "", "no key=value given")
+        return apply_changes(self, changes, Source(Path(origin)), fixed=FIXED_NODE_KEYS)
+
+    @staticmethod
+    def settable_keys() -> list[str]:
+        """The keys :meth:`with_changes` accepts (the config file's names), sorted."""
+        return sorted(set(keys_of(NodeConfig)) - FIXED_NODE_KEYS)
+
+    def settings(self) -> dict[str, Any]:
+        """The settable keys (config-file names) and their values."""
+        fields_by_key = keys_of(NodeConfig)
+        return {key: getattr(self, fields_by_key[key].name) for key in self.settable_keys()}
 
     def pid_params(self) -> PidParams:
         """The bootstrap PID's parameters, saturating at the input limits."""
@@ -1065,12 +800,12 @@ class NodeConfig:
 class CloudConfig:
     """The cloud pool's configuration file."""
 
-    listen: ListenConfig = field(metadata=_meta(_Table(ListenConfig), "UDP socket."))
-    pool: PoolConfig = field(metadata=_meta(_Table(PoolConfig), "Workers and operator API."))
-    bind: BindConfig = field(metadata=_meta(_Table(BindConfig), "Bind table."))
-    telemetry: TelemetryConfig = field(metadata=_meta(_Table(TelemetryConfig), "Rerun output."))
+    listen: ListenConfig = field(metadata=meta(Table(ListenConfig), "UDP socket."))
+    pool: PoolConfig = field(metadata=meta(Table(PoolConfig), "Workers and operator API."))
+    bind: BindConfig = field(metadata=meta(Table(BindConfig), "Bind table."))
+    telemetry: TelemetryConfig = field(metadata=meta(Table(TelemetryConfig), "Rerun output."))
     nodes: tuple[NodeConfig, ...] = field(
-        metadata=_meta(_Tables(NodeConfig), "The plants, one table each.")
+        metadata=meta(Tables(NodeConfig), "The plants, one table each.")
     )
 
     def _check(self) -> Iterator[tuple[str, str]]:
@@ -1096,15 +831,8 @@ class CloudConfig:
 
 
 def _load(path: str | os.PathLike[str], cls: type[_D]) -> _D:
-    ctx = _Ctx(Path(path).absolute())
-    try:
-        with open(ctx.file, "rb") as handle:
-            data = tomllib.load(handle)
-    except OSError as err:
-        raise ConfigError(path, "", f"cannot read: {err.strerror}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(path, "", f"not valid TOML: {err}") from None
-    return _build(cls, data, ctx, "")
+    source, data = load_toml(path)
+    return build(cls, data, source)
 
 
 def load_edge_config(path: str | os.PathLike[str]) -> EdgeConfig:
@@ -1132,49 +860,12 @@ def load_cloud_config(path: str | os.PathLike[str]) -> CloudConfig:
 # --- reference documentation -------------------------------------------------------------
 
 
-def _format_default(value: object) -> str:
-    if value is MISSING:
-        return "required"
-    if value is None:
-        return "unset"
-    if isinstance(value, bool):
-        return "`true`" if value else "`false`"
-    if isinstance(value, float) and value == math.inf:
-        return "`inf`"
-    if isinstance(value, CompensatorPolicy):
-        return f'`"{value.value}"`'
-    if isinstance(value, str | Path):
-        return f'`"{value}"`'
-    return f"`{value}`"
-
-
-def _reference_rows(cls: type[DataclassInstance], where: str) -> Iterator[tuple[str, list[str]]]:
-    rows = []
-    nested: list[tuple[str, type[DataclassInstance]]] = []
-    for f in fields(cls):
-        spec = f.metadata.get("spec")
-        if spec is None:
-            continue
-        name = _toml_name(f)
-        if isinstance(spec, _Table):
-            nested.append((_join(where, name), spec.cls))
-            continue
-        if isinstance(spec, _Tables):
-            nested.append((_join(where, name) + "[]", spec.cls))
-            continue
-        default = _format_default(f.default)
-        rows.append(f"| `{name}` | {spec.describe()} | {default} | {f.metadata['doc']} |")
-    yield where, rows
-    for sub, sub_cls in nested:
-        yield from _reference_rows(sub_cls, sub)
-
-
 def reference_markdown() -> str:
     """The key reference of both files as Markdown (``docs/configuration.md``)."""
     out: list[str] = []
     for title, cls in (("Edge daemon", EdgeConfig), ("Cloud pool", CloudConfig)):
         out.append(f"### {title}\n")
-        for where, rows in _reference_rows(cls, ""):
+        for where, rows in reference_rows(cls):
             if not rows:
                 continue
             if where.endswith("[]"):

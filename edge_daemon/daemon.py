@@ -49,6 +49,7 @@ from pathlib import Path
 
 from common.compensator import Compensator
 from common.config import EdgeConfig
+from common.errors import DpccsError
 from common.guard import SafetyGuard
 from common.notify import Notifier
 from common.pid import Pid
@@ -89,7 +90,7 @@ _NOTABLE_STATUS = (
 )
 
 
-class StartupError(Exception):
+class StartupError(DpccsError):
     """The daemon cannot start; the message is one line naming what and why."""
 
 

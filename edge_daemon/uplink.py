@@ -40,6 +40,7 @@ import struct
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from common.errors import DpccsError
 from common.protocol import NetTuple
 
 #: Largest datagram read whole from the cloud (the protocol's are at most 1200 bytes).
@@ -59,7 +60,7 @@ _NS = 1_000_000_000
 _MSG_TRUNC = int(socket.MSG_TRUNC)  # a plain int: IntFlag's & runs in Python
 
 
-class UplinkError(Exception):
+class UplinkError(DpccsError):
     """The socket cannot be set up; the message is one line naming what and why."""
 
 

@@ -30,6 +30,8 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
+from common.errors import DpccsError
+
 #: How long a child may take to say it is ready, and to exit after SIGTERM.
 READY_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
@@ -43,7 +45,7 @@ _PR_SET_PDEATHSIG = 1
 KEY_BYTES = 32
 
 
-class RunError(RuntimeError):
+class RunError(DpccsError, RuntimeError):
     """The run cannot go on: a child died or did not start (the message says which)."""
 
 

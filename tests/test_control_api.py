@@ -14,8 +14,9 @@ from typing import Any
 import pytest
 
 from cloud_pool import ctl
-from cloud_pool.control_api import CommandHandler, ControlServer, settable_keys
+from cloud_pool.control_api import CommandHandler, ControlServer
 from cloud_pool.front import CommandError
+from common.config import NodeConfig
 
 
 class FakeOperator:
@@ -77,7 +78,7 @@ def test_commands_reach_the_operator() -> None:
 
 
 def test_settable_keys_exclude_identity() -> None:
-    keys = settable_keys()
+    keys = NodeConfig.settable_keys()
     assert "lambda" in keys and "horizon" in keys and "pid_kp" in keys
     assert not {"id", "key_id", "key_file", "sample_period_s"} & set(keys)
 

@@ -12,7 +12,6 @@ from pathlib import Path
 import pytest
 from pool_config import write_config
 
-from cloud_pool.control_api import apply_node_params
 from cloud_pool.front import CommandError, FrontCore
 from cloud_pool.ipc import (
     Configure,
@@ -315,24 +314,30 @@ def test_operator_commands_validate(tmp_path: Path) -> None:
     rig = Rig(tmp_path, [1])
     with pytest.raises(CommandError, match="no node 9"):
         rig.front.set_reference(9, 0.1)
-    with pytest.raises(CommandError, match="number"):
+    # The reference is checked by the config file's own spec (one message for both).
+    with pytest.raises(
+        ConfigError,
+        match=r"^set-reference: reference_m: got string 'high'; allowed: finite number$",
+    ):
         rig.front.set_reference(1, "high")
-    with pytest.raises(CommandError, match="finite"):
+    with pytest.raises(ConfigError, match="reference_m: got number inf; allowed: finite number"):
         rig.front.set_reference(1, float("inf"))
+    assert rig.front.set_reference(1, 1) == 1.0  # an integer is a number, as in the file
+    assert rig.front.nodes[1].config.reference_m == 1.0
     with pytest.raises(CommandError, match="'pid' or 'ddpc'"):
         rig.front.set_mode(1, "fast")
     node = rig.front.nodes[1]
     with pytest.raises(
         ConfigError, match=r"lambda: got number -1.0; allowed: number in \[0, 1000000\]"
     ):
-        apply_node_params(node.config, {"lambda": -1.0})
+        node.config.with_changes({"lambda": -1.0}, origin="set-params")
     with pytest.raises(ConfigError, match=r"columns.*3·horizon"):
-        apply_node_params(node.config, {"horizon": 40})
+        node.config.with_changes({"horizon": 40}, origin="set-params")
     with pytest.raises(ConfigError, match="cannot change"):
-        apply_node_params(node.config, {"key_id": 5})
+        node.config.with_changes({"key_id": 5}, origin="set-params")
     with pytest.raises(ConfigError, match="unknown key"):
-        apply_node_params(node.config, {"gain": 5})
-    updated = apply_node_params(node.config, {"lambda": 0.05, "horizon": 25})
+        node.config.with_changes({"gain": 5}, origin="set-params")
+    updated = node.config.with_changes({"lambda": 0.05, "horizon": 25}, origin="set-params")
     rig.front.set_config(1, updated)
     assert node.params.lam == 0.05 and node.history.size == 2 * 25 + 100 - 1
 
