@@ -207,6 +207,10 @@ class Float(Spec):
             raise self.wrong(value, source, key)
         return x
 
+    def number(self, value: object, source: Source, key: str) -> float:
+        """:meth:`parse`, typed: for readers that check values one at a time."""
+        return float(self.parse(value, source, key))  # type: ignore[arg-type]
+
 
 @dataclass(frozen=True, slots=True)
 class Bool(Spec):

@@ -446,13 +446,29 @@ loss = { p_good_bad = 0.01, p_bad_good = 0.5, loss_bad = 0.8 }
             "min_s",
         ),
         ("[profile.x]\ndelay = { fixed_ms = 5, low_ms = 1 }", "profile.x.delay", "exactly one"),
-        ("[profile.x]\ndelay = { fixed_ms = -1 }", "profile.x.delay.fixed_ms", "got -1"),
+        (
+            "[profile.x]\ndelay = { fixed_ms = -1 }",
+            "profile.x.delay.fixed_ms",
+            "got integer -1; allowed: number in [0, inf)",
+        ),
         ("[profile.x]\njitter = 3", "profile.x.jitter", "unknown key"),
         ("[profile.x.uplink]\nbase = 'clean'", "profile.x.uplink.base", "unknown key"),
-        ("[profile.x]\nbase = 'nowhere'", "profile.x.base", "known: paper-beijing-8h"),
-        ("[profile.x]\nreorder = { fraction = 0.1 }", "profile.x.reorder", "extra_ms"),
+        (
+            "[profile.x]\nbase = 'nowhere'",
+            "profile.x.base",
+            "got string 'nowhere'; allowed: one of \"paper-beijing-8h\"",
+        ),
+        (
+            "[profile.x]\nreorder = { fraction = 0.1 }",
+            "profile.x.reorder.extra_ms",
+            "required key missing",
+        ),
         ("[profile.x]\nduplicate = 'yes'", "profile.x.duplicate", "number"),
-        ("[profile.x]\noutages = [{ start_s = 1 }]", "profile.x.outages[0]", "length_s"),
+        (
+            "[profile.x]\noutages = [{ start_s = 1 }]",
+            "profile.x.outages[0].length_s",
+            "required key missing",
+        ),
         (
             "[profile.x]\nperiodic_outage = { period_s = 1, length_s = 2 }",
             "profile.x.periodic_outage",
@@ -692,4 +708,4 @@ def test_cli_reports_a_bad_profile_file_with_file_and_key(tmp_path: Path) -> Non
         check=False,
     )
     assert done.returncode == 2
-    assert f"{path}: profile.x.loss.rate: must be in [0, 1]" in done.stderr
+    assert f"{path}: profile.x.loss.rate: got integer 2; allowed: number in [0, 1]" in done.stderr

@@ -10,13 +10,24 @@ from __future__ import annotations
 
 import math
 import os
-import tomllib
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import NoReturn, TypeVar
 
-from common.config import ConfigError
+from common.schema import (
+    Bool,
+    ConfigError,
+    FilePath,
+    Float,
+    OneOf,
+    Source,
+    Str,
+    check_keys,
+    construct,
+    expect_table,
+    join,
+    kind_of,
+    load_toml,
+)
 from lab.wan.impairments import (
     TAIL_QUANTILE,
     Bernoulli,
@@ -32,8 +43,6 @@ from lab.wan.impairments import (
     TraceDelay,
     UniformDelay,
 )
-
-_T = TypeVar("_T")
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,127 +187,65 @@ _DELAY_FORMS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 
-class _Reader:
-    """Type- and range-checked reads from one TOML file; every error names file and key."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-
-    def fail(self, key: str, problem: str) -> NoReturn:
-        raise ConfigError(self.path, key, problem)
-
-    def table(self, value: object, key: str) -> dict[str, object]:
-        if not isinstance(value, dict):
-            self.fail(key, f"must be a table, got {type(value).__name__}")
-        return value
-
-    def keys(
-        self,
-        table: dict[str, object],
-        key: str,
-        required: tuple[str, ...],
-        optional: tuple[str, ...] = (),
-    ) -> None:
-        allowed = required + optional
-        for name in table:
-            if name not in allowed:
-                self.fail(_join(key, name), f"unknown key; allowed here: {', '.join(allowed)}")
-        for name in required:
-            if name not in table:
-                self.fail(key, f"missing key {name!r}")
-
-    def number(
-        self,
-        value: object,
-        key: str,
-        *,
-        lo: float = 0.0,
-        hi: float = math.inf,
-        lo_open: bool = False,
-        hi_open: bool = False,
-    ) -> float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            self.fail(key, f"must be a number, got {type(value).__name__}")
-        number = float(value)
-        above = number > lo if lo_open else number >= lo
-        below = number < hi if hi_open else number <= hi
-        if not (math.isfinite(number) and above and below):
-            interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-            self.fail(key, f"must be in {interval}, got {value!r}")
-        return number
-
-    def ms(self, table: dict[str, object], name: str, key: str) -> float:
-        """A delay in ms, returned in seconds."""
-        return self.number(table[name], _join(key, name)) / 1000
-
-    def fraction(self, table: dict[str, object], name: str, key: str) -> float:
-        return self.number(table[name], _join(key, name), hi=1.0)
-
-    def seconds(self, table: dict[str, object], name: str, key: str) -> float:
-        return self.number(table[name], _join(key, name))
-
-    def boolean(self, value: object, key: str) -> bool:
-        if not isinstance(value, bool):
-            self.fail(key, f"must be true or false, got {value!r}")
-        return value
-
-    def build(self, key: str, make: Callable[..., _T], *args: object, **kwargs: object) -> _T:
-        # The dataclasses check relations between fields (min < mean < max, ...);
-        # re-raise their message under the key of the offending table.
-        try:
-            return make(*args, **kwargs)
-        except ValueError as err:
-            self.fail(key, str(err))
+# The figures' specs: delays in ms and times in s are non-negative, fractions in [0, 1].
+_NON_NEGATIVE = Float(0.0)
+_FRACTION = Float(0.0, 1.0)
+_POSITIVE = Float(0.0, lo_open=True)
+_BELOW_ONE = Float(0.0, 1.0, hi_open=True)
+_TAIL = Float(0.5, 1.0, lo_open=True, hi_open=True)
+_BURST = Float(1.0)
+_DESCRIPTION = Str()
 
 
-def _join(key: str, name: str) -> str:
-    return f"{key}.{name}" if key else name
+def _figure(source: Source, table: dict[str, object], name: str, key: str, spec: Float) -> float:
+    return spec.number(table[name], source, join(key, name))
 
 
-def _read_delay(r: _Reader, value: object, key: str) -> Delay:
-    table = r.table(value, key)
+def _ms(source: Source, table: dict[str, object], name: str, key: str) -> float:
+    """A delay in ms, returned in seconds."""
+    return _figure(source, table, name, key, _NON_NEGATIVE) / 1000
+
+
+def _flag(source: Source, value: object, key: str) -> bool:
+    return bool(Bool().parse(value, source, key))
+
+
+def _read_delay(r: Source, value: object, key: str) -> Delay:
+    table = expect_table(value, r, key)
     markers = [m for m in _DELAY_FORMS if m in table]
     if len(markers) != 1:
         forms = "; ".join(" + ".join(req) for req, _ in _DELAY_FORMS.values())
-        r.fail(key, f"give exactly one form of delay: {forms}")
-    r.keys(table, key, *_DELAY_FORMS[markers[0]])
+        raise r.error(key, f"give exactly one form of delay: {forms}")
+    check_keys(table, r, key, *_DELAY_FORMS[markers[0]])
     if "fixed_ms" in table:
-        return FixedDelay(r.ms(table, "fixed_ms", key))
+        return FixedDelay(_ms(r, table, "fixed_ms", key))
     if "low_ms" in table:
-        return r.build(key, UniformDelay, r.ms(table, "low_ms", key), r.ms(table, "high_ms", key))
+        low, high = (_ms(r, table, name, key) for name in ("low_ms", "high_ms"))
+        return construct(r, key, UniformDelay, low, high)
     if "min_ms" in table:
-        figures = [r.ms(table, name, key) for name in ("min_ms", "mean_ms", "max_ms")]
+        figures = [_ms(r, table, name, key) for name in ("min_ms", "mean_ms", "max_ms")]
         tail = TAIL_QUANTILE
         if "tail_quantile" in table:
-            tail = r.number(
-                table["tail_quantile"],
-                _join(key, "tail_quantile"),
-                lo=0.5,
-                hi=1.0,
-                lo_open=True,
-                hi_open=True,
-            )
-        return r.build(key, JitterDelay, *figures, tail)
-    replay = r.boolean(table["replay"], _join(key, "replay")) if "replay" in table else False
+            tail = _figure(r, table, "tail_quantile", key, _TAIL)
+        return construct(r, key, JitterDelay, *figures, tail)
+    replay = _flag(r, table["replay"], join(key, "replay")) if "replay" in table else False
     if "trace_ms" in table:
         trace = table["trace_ms"]
-        where = _join(key, "trace_ms")
+        where = join(key, "trace_ms")
         if not isinstance(trace, list) or not trace:
-            r.fail(where, "must be a non-empty array of delays in ms")
-        delays = [r.number(v, f"{where}[{i}]") / 1000 for i, v in enumerate(trace)]
+            raise r.error(where, f"got {kind_of(trace)}; allowed: non-empty array of delays in ms")
+        delays = [_NON_NEGATIVE.number(v, r, f"{where}[{i}]") / 1000 for i, v in enumerate(trace)]
         return TraceDelay(tuple(delays), replay)
-    return TraceDelay(_read_trace_file(r, table["trace_file"], _join(key, "trace_file")), replay)
+    return TraceDelay(_read_trace_file(r, table["trace_file"], join(key, "trace_file")), replay)
 
 
-def _read_trace_file(r: _Reader, value: object, key: str) -> tuple[float, ...]:
-    if not isinstance(value, str):
-        r.fail(key, f"must be a path string, got {type(value).__name__}")
-    # Relative to the profile file, as every path in this project's TOML files.
-    path = r.path.parent / value
+def _read_trace_file(r: Source, value: object, key: str) -> tuple[float, ...]:
+    path = FilePath().parse(value, r, key)  # relative to the profile file
+    assert isinstance(path, Path)
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except OSError as err:
-        r.fail(key, f"cannot read {path}: {err.strerror}")
+        raise r.error(key, f"cannot read {path}: {err.strerror}") from None
     delays = []
     for number, line in enumerate(lines, start=1):
         text = line.partition("#")[0].strip()
@@ -307,104 +254,110 @@ def _read_trace_file(r: _Reader, value: object, key: str) -> tuple[float, ...]:
         try:
             delay_ms = float(text)
         except ValueError:
-            r.fail(key, f"{path}:{number}: expected one delay in ms per line, got {text!r}")
+            raise r.error(
+                key, f"{path}:{number}: expected one delay in ms per line, got {text!r}"
+            ) from None
         if not (math.isfinite(delay_ms) and delay_ms >= 0.0):
-            r.fail(key, f"{path}:{number}: delay must be >= 0 ms, got {text!r}")
+            raise r.error(key, f"{path}:{number}: delay must be >= 0 ms, got {text!r}")
         delays.append(delay_ms / 1000)
     if not delays:
-        r.fail(key, f"{path} holds no delays")
+        raise r.error(key, f"{path} holds no delays")
     return tuple(delays)
 
 
-def _read_loss(r: _Reader, value: object, key: str) -> Loss:
-    table = r.table(value, key)
+def _read_loss(r: Source, value: object, key: str) -> Loss:
+    table = expect_table(value, r, key)
     if "p_good_bad" in table or "p_bad_good" in table:
-        r.keys(table, key, ("p_good_bad", "p_bad_good"), ("loss_good", "loss_bad"))
-        figures = {name: r.fraction(table, name, key) for name in table}
-        return r.build(key, GilbertElliott, **figures)
-    r.keys(table, key, ("rate",), ("mean_burst",))
+        check_keys(table, r, key, ("p_good_bad", "p_bad_good"), ("loss_good", "loss_bad"))
+        figures = {name: _figure(r, table, name, key, _FRACTION) for name in table}
+        return construct(r, key, GilbertElliott, **figures)
+    check_keys(table, r, key, ("rate",), ("mean_burst",))
     if "mean_burst" not in table:
-        return Bernoulli(r.fraction(table, "rate", key))
-    rate = r.number(table["rate"], _join(key, "rate"), hi=1.0, hi_open=True)
-    burst = r.number(table["mean_burst"], _join(key, "mean_burst"), lo=1.0)
-    return r.build(key, GilbertElliott.from_rate, rate, burst)
+        return Bernoulli(_figure(r, table, "rate", key, _FRACTION))
+    rate = _figure(r, table, "rate", key, _BELOW_ONE)
+    burst = _figure(r, table, "mean_burst", key, _BURST)
+    return construct(r, key, GilbertElliott.from_rate, rate, burst)
 
 
-def _read_outages(r: _Reader, value: object, key: str) -> tuple[Outage, ...]:
+def _read_outages(r: Source, value: object, key: str) -> tuple[Outage, ...]:
     if not isinstance(value, list):
-        r.fail(key, "must be an array of tables { start_s = ..., length_s = ... }")
+        allowed = "array of tables { start_s = ..., length_s = ... }"
+        raise r.error(key, f"got {kind_of(value)}; allowed: {allowed}")
     outages = []
     for i, item in enumerate(value):
         where = f"{key}[{i}]"
-        table = r.table(item, where)
-        r.keys(table, where, ("start_s", "length_s"))
-        outages.append(
-            Outage(r.seconds(table, "start_s", where), r.seconds(table, "length_s", where))
+        table = expect_table(item, r, where)
+        check_keys(table, r, where, ("start_s", "length_s"))
+        start, length = (
+            _figure(r, table, name, where, _NON_NEGATIVE) for name in ("start_s", "length_s")
         )
+        outages.append(construct(r, where, Outage, start, length))
     return tuple(outages)
 
 
-def _read_periodic(r: _Reader, value: object, key: str) -> PeriodicOutage:
-    table = r.table(value, key)
-    r.keys(table, key, ("period_s", "length_s"), ("first_s",))
-    period = r.number(table["period_s"], _join(key, "period_s"), lo_open=True)
-    length = r.seconds(table, "length_s", key)
-    first = r.seconds(table, "first_s", key) if "first_s" in table else 0.0
-    return r.build(key, PeriodicOutage, period, length, first)
+def _read_periodic(r: Source, value: object, key: str) -> PeriodicOutage:
+    table = expect_table(value, r, key)
+    check_keys(table, r, key, ("period_s", "length_s"), ("first_s",))
+    period = _figure(r, table, "period_s", key, _POSITIVE)
+    length = _figure(r, table, "length_s", key, _NON_NEGATIVE)
+    first = _figure(r, table, "first_s", key, _NON_NEGATIVE) if "first_s" in table else 0.0
+    return construct(r, key, PeriodicOutage, period, length, first)
 
 
-def _read_reorder(r: _Reader, value: object, key: str) -> Reorder:
-    table = r.table(value, key)
-    r.keys(table, key, ("fraction", "extra_ms"))
-    return Reorder(r.fraction(table, "fraction", key), r.ms(table, "extra_ms", key))
+def _read_reorder(r: Source, value: object, key: str) -> Reorder:
+    table = expect_table(value, r, key)
+    check_keys(table, r, key, ("fraction", "extra_ms"))
+    fraction = _figure(r, table, "fraction", key, _FRACTION)
+    return construct(r, key, Reorder, fraction, _ms(r, table, "extra_ms", key))
 
 
-def _read_link(r: _Reader, link: Link, table: dict[str, object], key: str) -> Link:
+def _read_link(r: Source, link: Link, table: dict[str, object], key: str) -> Link:
     """``link`` with the keys of ``table`` that describe a direction replaced."""
 
     def has(name: str) -> bool:
         return name in table
 
     return Link(
-        delay=_read_delay(r, table["delay"], _join(key, "delay")) if has("delay") else link.delay,
-        loss=_read_loss(r, table["loss"], _join(key, "loss")) if has("loss") else link.loss,
+        delay=_read_delay(r, table["delay"], join(key, "delay")) if has("delay") else link.delay,
+        loss=_read_loss(r, table["loss"], join(key, "loss")) if has("loss") else link.loss,
         reorder=(
-            _read_reorder(r, table["reorder"], _join(key, "reorder"))
+            _read_reorder(r, table["reorder"], join(key, "reorder"))
             if has("reorder")
             else link.reorder
         ),
-        duplicate=r.fraction(table, "duplicate", key) if has("duplicate") else link.duplicate,
+        duplicate=(
+            _figure(r, table, "duplicate", key, _FRACTION) if has("duplicate") else link.duplicate
+        ),
         outages=(
-            _read_outages(r, table["outages"], _join(key, "outages"))
+            _read_outages(r, table["outages"], join(key, "outages"))
             if has("outages")
             else link.outages
         ),
         periodic_outage=(
-            _read_periodic(r, table["periodic_outage"], _join(key, "periodic_outage"))
+            _read_periodic(r, table["periodic_outage"], join(key, "periodic_outage"))
             if has("periodic_outage")
             else link.periodic_outage
         ),
         preserve_order=(
-            r.boolean(table["preserve_order"], _join(key, "preserve_order"))
+            _flag(r, table["preserve_order"], join(key, "preserve_order"))
             if has("preserve_order")
             else link.preserve_order
         ),
     )
 
 
-def _read_profile(r: _Reader, name: str, value: object, known: dict[str, Profile]) -> Profile:
+def _read_profile(r: Source, name: str, value: object, known: dict[str, Profile]) -> Profile:
     key = f"profile.{name}"
-    table = r.table(value, key)
-    r.keys(table, key, (), _PROFILE_KEYS)
+    table = expect_table(value, r, key)
+    check_keys(table, r, key, (), _PROFILE_KEYS)
     base = Profile(name, "", Link(), Link())
     if "base" in table:
-        base_name = table["base"]
-        if not isinstance(base_name, str) or base_name not in known:
-            r.fail(f"{key}.base", f"unknown profile {base_name!r}; known: {', '.join(known)}")
+        base_name = OneOf(tuple(known)).parse(table["base"], r, f"{key}.base")
+        assert isinstance(base_name, str)
         base = known[base_name]
-    description = table.get("description", base.description)
-    if not isinstance(description, str):
-        r.fail(f"{key}.description", "must be a string")
+    description = base.description
+    if "description" in table:
+        description = str(_DESCRIPTION.parse(table["description"], r, f"{key}.description"))
     # Keys directly in the profile's table apply to both directions, then the
     # direction's own table overrides them.
     links = {}
@@ -412,8 +365,8 @@ def _read_profile(r: _Reader, name: str, value: object, known: dict[str, Profile
         link = _read_link(r, base_link, table, key)
         if direction in table:
             where = f"{key}.{direction}"
-            sub = r.table(table[direction], where)
-            r.keys(sub, where, (), _LINK_KEYS)
+            sub = expect_table(table[direction], r, where)
+            check_keys(sub, r, where, (), _LINK_KEYS)
             link = _read_link(r, link, sub, where)
         links[direction] = link
     return Profile(name, description, links["uplink"], links["downlink"])
@@ -438,18 +391,11 @@ def load_profiles(path: str | os.PathLike[str]) -> dict[str, Profile]:
     ConfigError
         Naming the file, the dotted key and what is allowed.
     """
-    r = _Reader(Path(path))
-    try:
-        with open(path, "rb") as handle:
-            data = tomllib.load(handle)
-    except OSError as err:
-        r.fail("", f"cannot read: {err.strerror}")
-    except tomllib.TOMLDecodeError as err:
-        r.fail("", f"not valid TOML: {err}")
-    r.keys(data, "", (), ("profile",))
-    tables = r.table(data.get("profile", {}), "profile")
+    r, data = load_toml(path)
+    check_keys(data, r, "", (), ("profile",))
+    tables = expect_table(data.get("profile", {}), r, "profile")
     if not tables:
-        r.fail("", "defines no profile; add a [profile.NAME] table")
+        raise r.error("", "defines no profile; add a [profile.NAME] table")
     known = dict(PROFILES)
     defined: dict[str, Profile] = {}
     for name, value in tables.items():
