@@ -445,7 +445,7 @@ def construct(source: Source, where: str, make: Callable[..., _T], *args: Any, *
     except ConfigError as err:
         raise source.error(join(where, err.key), err.problem) from None
     except ValueError as err:
-        raise source.error(where or "(top level)", str(err)) from None
+        raise source.error(where, str(err)) from None
 
 
 def _first_problem(obj: object, source: Source, where: str) -> None:

@@ -47,11 +47,23 @@ from __future__ import annotations
 import enum
 import math
 import random
-import tomllib
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol, runtime_checkable
+
+from common.schema import (
+    Float,
+    Int,
+    OneOf,
+    Source,
+    build,
+    check_keys,
+    construct,
+    load_toml,
+    meta,
+    validate,
+)
 
 #: A matrix as rows of floats (row-major); small enough that pure Python is fine.
 Matrix = tuple[tuple[float, ...], ...]
@@ -87,29 +99,15 @@ class Plant(Protocol):
 # --------------------------------------------------------------------------- ranges
 
 
-@dataclass(frozen=True, slots=True)
-class _Range:
-    """Allowed interval of a parameter, for validation and for error messages."""
-
-    lo: float
-    hi: float
-    lo_open: bool = False
-    hi_open: bool = False
-
-    def contains(self, value: float) -> bool:
-        above = value > self.lo if self.lo_open else value >= self.lo
-        below = value < self.hi if self.hi_open else value <= self.hi
-        return above and below
-
-    def __str__(self) -> str:
-        return (
-            f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
-        )
+def _ranged(default: float, lo: float, hi: float, doc: str, *, lo_open: bool = False) -> float:
+    """A dataclass field whose allowed range travels in its schema spec."""
+    return field(default=default, metadata=meta(Float(lo, hi, lo_open=lo_open), doc))
 
 
-def _ranged(default: float, lo: float, hi: float, *, lo_open: bool = False) -> float:
-    """A dataclass field whose allowed range travels in its metadata."""
-    return field(default=default, metadata={"range": _Range(lo, hi, lo_open=lo_open)})
+#: A discrete plant's sample period (s).
+_TS = Float(0.0, 3600.0, lo_open=True)
+#: The plant file's selector.
+_KIND = OneOf(("ball_beam", "lti"))
 
 
 def _is_number(value: object) -> bool:
@@ -132,8 +130,9 @@ class BallBeamParams:
     """Ball-beam parameters: the paper's Table "Symbol description and parameter" plus servo,
     sensor and integration settings chosen here.
 
-    Every field is range-checked on construction (:class:`ValueError` naming the
-    field and its allowed range). SI units throughout; angles in rad.
+    Every field is range-checked on construction by its schema spec
+    (:class:`~common.schema.ConfigError`, a :class:`ValueError`, naming the field and
+    what is allowed), as a plant file is. SI units throughout; angles in rad.
 
     Attributes
     ----------
@@ -176,42 +175,46 @@ class BallBeamParams:
         0.04, far inside RK4's stability region) and the end-stop impacts.
     """
 
-    beam_length: float = _ranged(0.4, 0.0, 10.0, lo_open=True)
-    gear_radius: float = _ranged(0.04, 0.0, 10.0, lo_open=True)
-    ball_radius: float = _ranged(0.015, 0.0, 1.0, lo_open=True)
-    ball_inertia: float = _ranged(9.9e-6, 0.0, 1.0)
-    ball_mass: float = _ranged(0.11, 0.0, 100.0, lo_open=True)
-    gravity: float = _ranged(9.81, 0.0, 100.0, lo_open=True)
-    servo_natural_frequency: float = _ranged(40.0, 0.0, 500.0, lo_open=True)
-    servo_damping: float = _ranged(0.8, 0.0, 10.0, lo_open=True)
-    servo_angle_limit: float = _ranged(math.radians(45.0), 0.0, math.pi / 2, lo_open=True)
-    servo_rate_limit: float = _ranged(10.0, 0.0, 1000.0, lo_open=True)
-    noise_std: float = _ranged(0.0, 0.0, 1.0)
-    quantisation: float = _ranged(0.0, 0.0, 1.0)
-    seed: int = field(default=0, metadata={"range": _Range(0, 2**63 - 1)})
-    initial_position: float = _ranged(0.1, 0.0, 10.0)
-    substep: float = _ranged(0.001, 0.0, 0.01, lo_open=True)
+    beam_length: float = _ranged(0.4, 0.0, 10.0, "Beam length L (m).", lo_open=True)
+    gear_radius: float = _ranged(
+        0.04, 0.0, 10.0, "Gear radius d (m); below beam_length.", lo_open=True
+    )
+    ball_radius: float = _ranged(0.015, 0.0, 1.0, "Ball radius R (m).", lo_open=True)
+    ball_inertia: float = _ranged(9.9e-6, 0.0, 1.0, "Ball moment of inertia J_b (kg m^2).")
+    ball_mass: float = _ranged(0.11, 0.0, 100.0, "Ball mass m (kg).", lo_open=True)
+    gravity: float = _ranged(9.81, 0.0, 100.0, "Gravity g (m/s^2).", lo_open=True)
+    servo_natural_frequency: float = _ranged(
+        40.0, 0.0, 500.0, "Servo angle loop wn (rad/s).", lo_open=True
+    )
+    servo_damping: float = _ranged(0.8, 0.0, 10.0, "Servo angle loop zeta.", lo_open=True)
+    servo_angle_limit: float = _ranged(
+        math.radians(45.0), 0.0, math.pi / 2, "Gear angle limit (rad).", lo_open=True
+    )
+    servo_rate_limit: float = _ranged(
+        10.0, 0.0, 1000.0, "Gear angle rate limit (rad/s).", lo_open=True
+    )
+    noise_std: float = _ranged(0.0, 0.0, 1.0, "Sensor noise standard deviation (m).")
+    quantisation: float = _ranged(0.0, 0.0, 1.0, "Sensor quantisation step (m).")
+    seed: int = field(default=0, metadata=meta(Int(0, 2**63 - 1), "Sensor noise seed."))
+    initial_position: float = _ranged(
+        0.1, 0.0, 10.0, "Ball position after reset (m); at most beam_length."
+    )
+    substep: float = _ranged(0.001, 0.0, 0.01, "Longest RK4 step (s).", lo_open=True)
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            allowed: _Range = f.metadata["range"]
-            if f.type == "int":
-                if not isinstance(value, int) or isinstance(value, bool):
-                    raise ValueError(f"'{f.name}' must be an integer in {allowed}, got {value!r}")
-            elif not _is_number(value) or not math.isfinite(value):
-                raise ValueError(f"'{f.name}' must be a number in {allowed}, got {value!r}")
-            if not allowed.contains(value):
-                raise ValueError(f"'{f.name}' must be in {allowed}, got {value!r}")
+        validate(self, Source(Path(type(self).__name__)))
+
+    def _check(self) -> Iterator[tuple[str, str]]:
         if self.gear_radius >= self.beam_length:
-            raise ValueError(
-                f"'gear_radius' must be in (0, beam_length = {self.beam_length:g}), "
-                f"got {self.gear_radius!r}"
+            yield (
+                "gear_radius",
+                f"got {self.gear_radius!r}; allowed: below beam_length = {self.beam_length:g}",
             )
         if self.initial_position > self.beam_length:
-            raise ValueError(
-                f"'initial_position' must be in [0, beam_length = {self.beam_length:g}], "
-                f"got {self.initial_position!r}"
+            yield (
+                "initial_position",
+                f"got {self.initial_position!r}; allowed: at most beam_length = "
+                f"{self.beam_length:g}",
             )
 
     @property
@@ -589,7 +592,8 @@ class LtiPlant:
     Raises
     ------
     ValueError
-        A matrix has the wrong shape or a non-finite entry, or ``ts`` is not in (0, 3600].
+        A matrix has the wrong shape or a non-finite entry, or ``ts`` is not in (0, 3600]
+        (then a :class:`~common.schema.ConfigError` naming ``Ts``).
     """
 
     def __init__(
@@ -613,11 +617,7 @@ class LtiPlant:
         self._c = _matrix("C", c, "p x n", cols=n)
         p = len(self._c)
         self._d = _matrix("D", d, "p x m", rows=p, cols=m) if d is not None else ((0.0,) * m,) * p
-        if not (
-            _is_number(ts) and math.isfinite(ts) and _Range(0.0, 3600.0, lo_open=True).contains(ts)
-        ):
-            raise ValueError(f"'Ts' must be a number in (0, 3600] s, got {ts!r}")
-        self._ts = float(ts)
+        self._ts = _TS.number(ts, Source(Path(type(self).__name__)), "Ts")
         if x0 is not None and (not isinstance(x0, Sequence) or len(x0) != n):
             raise ValueError(f"'x0' must be a list of n = {n} numbers, got {x0!r}")
         self._x0 = _matrix("x0", [x0], "1 x n", cols=n)[0] if x0 is not None else (0.0,) * n
@@ -722,8 +722,6 @@ def _matrix(
 
 # --------------------------------------------------------------------------- configuration
 
-_LTI_KEYS = frozenset({"kind", "A", "B", "C", "D", "Ts", "x0"})
-
 
 def plant_from_mapping(
     config: Mapping[str, object], source: str = "<mapping>"
@@ -739,43 +737,35 @@ def plant_from_mapping(
     config : Mapping[str, object]
         The keys and values.
     source : str
-        Where ``config`` came from, quoted in error messages.
+        Where ``config`` came from, named in error messages as a file is.
 
     Raises
     ------
-    ValueError
+    ConfigError
         Missing or unknown ``kind``, an unknown key, a wrong type or an out-of-range
         value; the message names ``source``, the key and what is allowed.
     """
-    kind = config.get("kind")
-    try:
-        if kind == "ball_beam":
-            allowed = {f.name for f in fields(BallBeamParams)}
-            _reject_unknown(config, allowed | {"kind"})
-            overrides = {k: v for k, v in config.items() if k != "kind"}
-            return BallBeam(BallBeamParams(**overrides))  # type: ignore[arg-type]
-        if kind == "lti":
-            _reject_unknown(config, _LTI_KEYS)
-            for key in ("A", "B", "C", "Ts"):
-                if key not in config:
-                    raise ValueError(f"missing key '{key}'")
-            return LtiPlant(
-                config["A"],  # type: ignore[arg-type]
-                config["B"],  # type: ignore[arg-type]
-                config["C"],  # type: ignore[arg-type]
-                config.get("D"),  # type: ignore[arg-type]
-                ts=config["Ts"],  # type: ignore[arg-type]
-                x0=config.get("x0"),  # type: ignore[arg-type]
-            )
-        raise ValueError(f"'kind' must be one of 'ball_beam', 'lti', got {kind!r}")
-    except ValueError as exc:
-        raise ValueError(f"{source}: {exc}") from None
+    return _plant(dict(config), Source(Path(source)))
 
 
-def _reject_unknown(config: Mapping[str, object], allowed: frozenset[str] | set[str]) -> None:
-    unknown = sorted(set(config) - allowed)
-    if unknown:
-        raise ValueError(f"unknown key '{unknown[0]}' (allowed: {', '.join(sorted(allowed))})")
+def _plant(config: dict[str, object], source: Source) -> BallBeam | LtiPlant:
+    if "kind" not in config:
+        raise source.error("kind", f"required key missing; allowed: {_KIND.describe()}")
+    kind = _KIND.parse(config.pop("kind"), source, "kind")
+    if kind == "ball_beam":
+        return BallBeam(build(BallBeamParams, config, source))
+    check_keys(config, source, "", ("A", "B", "C", "Ts"), ("D", "x0"))
+    return construct(
+        source,
+        "",
+        LtiPlant,
+        config["A"],
+        config["B"],
+        config["C"],
+        config.get("D"),
+        ts=config["Ts"],
+        x0=config.get("x0"),
+    )
 
 
 def load_plant(path: str | Path) -> BallBeam | LtiPlant:
@@ -783,14 +773,9 @@ def load_plant(path: str | Path) -> BallBeam | LtiPlant:
 
     Raises
     ------
-    OSError
-        The file cannot be read.
-    ValueError
-        The file is not valid TOML or describes no valid plant; the message names the file.
+    ConfigError
+        The file cannot be read, is not valid TOML or describes no valid plant; the
+        message names the file, the key and what is allowed.
     """
-    path = Path(path)
-    try:
-        config = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
-    return plant_from_mapping(config, source=str(path))
+    source, config = load_toml(path)
+    return _plant(config, source)

@@ -12,6 +12,7 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 
+from common.schema import ConfigError
 from lab.plant import (
     BallBeam,
     BallBeamParams,
@@ -48,18 +49,21 @@ def test_defaults_are_the_papers_table() -> None:
 @pytest.mark.parametrize(
     ("key", "value", "allowed"),
     [
-        ("beam_length", 0.0, "(0, 10]"),
-        ("servo_damping", -0.1, "(0, 10]"),
-        ("noise_std", -1e-3, "[0, 1]"),
-        ("servo_angle_limit", 2.0, "(0, 1.5708]"),
-        ("seed", 1.5, "[0, 9.22337e+18]"),
-        ("initial_position", 0.5, "[0, beam_length = 0.4]"),
-        ("gear_radius", 0.5, "(0, beam_length = 0.4)"),
-        ("ball_mass", math.nan, "(0, 100]"),
+        ("beam_length", 0.0, "number in (0, 10]"),
+        ("servo_damping", -0.1, "number in (0, 10]"),
+        ("noise_std", -1e-3, "number in [0, 1]"),
+        ("servo_angle_limit", 2.0, "number in (0, 1.5708]"),
+        ("seed", 1.5, "integer in [0, 9223372036854775807]"),
+        ("initial_position", 0.5, "at most beam_length = 0.4"),
+        ("gear_radius", 0.5, "below beam_length = 0.4"),
+        ("ball_mass", math.nan, "number in (0, 100]"),
     ],
 )
 def test_params_are_range_checked(key: str, value: float, allowed: str) -> None:
-    with pytest.raises(ValueError, match=f"'{key}'.*{re.escape(allowed)}"):
+    # The schema engine's words, as for every configuration file.
+    with pytest.raises(
+        ConfigError, match=f"^BallBeamParams: {key}: got .*; allowed: {re.escape(allowed)}$"
+    ):
         BallBeamParams(**{key: value})  # type: ignore[arg-type]
 
 
@@ -368,7 +372,10 @@ def test_lti_plant_insists_on_its_period_and_input_size() -> None:
         ),
         ({"a": [[math.nan]], "b": [[1.0]], "c": [[1.0]]}, "'A' entries"),
         ({"a": [], "b": [[1.0]], "c": [[1.0]]}, "'A' must be a non-empty"),
-        ({"a": [[1.0]], "b": [[1.0]], "c": [[1.0]], "ts": 0.0}, r"'Ts' must be a number in \(0"),
+        (
+            {"a": [[1.0]], "b": [[1.0]], "c": [[1.0]], "ts": 0.0},
+            r"^LtiPlant: Ts: got number 0.0; allowed: number in \(0, 3600\]$",
+        ),
     ],
 )
 def test_lti_plant_validates_its_matrices(kwargs: dict[str, object], message: str) -> None:
@@ -415,19 +422,32 @@ def test_lti_file_builds_a_mimo_plant(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("text", "pattern"),
     [
-        ('kind = "ball_beam"\nnoise = 0.1\n', r"unknown key 'noise' \(allowed: .*noise_std"),
-        ('kind = "ball_beam"\nnoise_std = "small"\n', r"'noise_std' must be a number in \[0, 1\]"),
-        ('kind = "ball_beam"\nnoise_std = true\n', r"'noise_std' must be a number"),
-        ('kind = "ball_beam"\nbeam_length = 20.0\n', r"'beam_length' must be in \(0, 10\], got 20"),
-        ('kind = "ball_beam"\nseed = 1.5\n', r"'seed' must be an integer"),
-        ('kind = "pendulum"\n', r"'kind' must be one of 'ball_beam', 'lti', got 'pendulum'"),
-        ("noise_std = 0.1\n", r"'kind' must be one of"),
-        ('kind = "lti"\nTs = 0.02\nA = [[1.0]]\nB = [[1.0]]\n', r"missing key 'C'"),
+        ('kind = "ball_beam"\nnoise = 0.1\n', r"noise: unknown key; allowed keys: .*noise_std"),
+        (
+            'kind = "ball_beam"\nnoise_std = "small"\n',
+            r"noise_std: got string 'small'; allowed: number in \[0, 1\]",
+        ),
+        ('kind = "ball_beam"\nnoise_std = true\n', r"noise_std: got boolean True; allowed: number"),
+        (
+            'kind = "ball_beam"\nbeam_length = 20.0\n',
+            r"beam_length: got number 20.0; allowed: number in \(0, 10\]",
+        ),
+        ('kind = "ball_beam"\nbeam_length = 0.03\n', r"gear_radius: .*below beam_length = 0.03"),
+        ('kind = "ball_beam"\nseed = 1.5\n', r"seed: got number 1.5; allowed: integer"),
+        (
+            'kind = "pendulum"\n',
+            r"kind: got string 'pendulum'; allowed: one of \"ball_beam\", \"lti\"",
+        ),
+        ("noise_std = 0.1\n", r"kind: required key missing; allowed: one of"),
+        ('kind = "lti"\nTs = 0.02\nA = [[1.0]]\nB = [[1.0]]\n', r"C: required key missing"),
         (
             'kind = "lti"\nTs = 0.02\nA = [[1.0]]\nB = [[1.0]]\nC = [[1.0]]\nE = 1\n',
-            "unknown key 'E'",
+            "E: unknown key",
         ),
-        ('kind = "lti"\nTs = -1\nA = [[1.0]]\nB = [[1.0]]\nC = [[1.0]]\n', r"'Ts' must be .*3600"),
+        (
+            'kind = "lti"\nTs = -1\nA = [[1.0]]\nB = [[1.0]]\nC = [[1.0]]\n',
+            r"Ts: got integer -1; allowed: number in \(0, 3600\]",
+        ),
         ('kind = "lti"\nTs = 1\nA = [[1.0]]\nB = [["x"]]\nC = [[1.0]]\n', r"'B' entries"),
         (
             'kind = "lti"\nTs = 1\nA = [[1.0]]\nB = [[1.0]]\nC = [[1.0]]\nx0 = 3\n',
@@ -445,11 +465,13 @@ def test_bad_plant_files_are_rejected_naming_file_and_key(
 ) -> None:
     path = tmp_path / "plant.toml"
     path.write_text(text)
-    with pytest.raises(ValueError, match=pattern) as info:
+    with pytest.raises(ConfigError, match=pattern) as info:
         load_plant(path)
     assert str(info.value).startswith(f"{path}: ")
 
 
 def test_mapping_errors_name_the_source() -> None:
-    with pytest.raises(ValueError, match=r"^site-7: 'gravity' must be in"):
+    with pytest.raises(
+        ConfigError, match=r"^site-7: gravity: got number -9.81; allowed: number in"
+    ):
         plant_from_mapping({"kind": "ball_beam", "gravity": -9.81}, source="site-7")
