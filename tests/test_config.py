@@ -20,6 +20,7 @@ from common.compensator import ActuatorLimits, CompensatorPolicy
 from common.config import (
     MIN_KEY_BYTES,
     ConfigError,
+    NodeConfig,
     load_cloud_config,
     load_edge_config,
     load_key,
@@ -373,6 +374,55 @@ def test_missing_file_names_the_file(tmp_path: Path) -> None:
 
 def test_config_error_is_a_value_error() -> None:
     assert issubclass(ConfigError, ValueError)
+
+
+# --- run-time changes: NodeConfig.with_changes ---------------------------------------------
+
+
+def test_with_changes_returns_a_new_checked_config(cfg_dir: Path) -> None:
+    node = load_cloud_config(write(cfg_dir, cloud_table(), "cloud.toml")).nodes[0]
+    changed = node.with_changes({"lambda": 0.05, "horizon": 25, "delay_aware": True}, origin="x")
+    assert (changed.lam, changed.horizon, changed.delay_aware) == (0.05, 25, True)
+    assert isinstance(changed.lam, float) and node.lam == defaults.LAMBDA  # node unchanged
+    assert changed.settings()["lambda"] == 0.05 and "key_file" not in changed.settings()
+    assert set(changed.settings()) == set(NodeConfig.settable_keys())
+    # An integer where a number is allowed, as in the file.
+    assert node.with_changes({"reference_m": 1}, origin="x").reference_m == 1.0
+
+
+@pytest.mark.parametrize(
+    ("changes", "key", "problem"),
+    [
+        ({"lambda": -1.0}, "lambda", "got number -1.0; allowed: number in [0, 1000000]"),
+        ({"lambda": "big"}, "lambda", "got string 'big'; allowed: number in [0, 1000000]"),
+        ({"delay_aware": 1}, "delay_aware", "got integer 1; allowed: boolean"),
+        ({"horizon": 40}, "columns", "got 100; allowed: at least 3·horizon = 120"),
+        ({"key_id": 5}, "key_id", "cannot change at run time; allowed keys: blend_samples"),
+        ({"sample_period_s": 0.01}, "sample_period_s", "cannot change at run time"),
+        ({"lam": 0.1}, "lam", "unknown key; allowed keys: blend_samples"),
+        ({}, "", "no key=value given"),
+    ],
+)
+def test_with_changes_refuses_as_the_file_does(
+    cfg_dir: Path, changes: dict[str, object], key: str, problem: str
+) -> None:
+    node = load_cloud_config(write(cfg_dir, cloud_table(), "cloud.toml")).nodes[0]
+    with pytest.raises(ConfigError) as caught:
+        node.with_changes(changes, origin="set-params")
+    assert (caught.value.file, caught.value.key) == ("set-params", key)
+    assert caught.value.problem.startswith(problem)
+
+
+def test_with_changes_and_the_file_give_the_same_message(cfg_dir: Path) -> None:
+    table = cloud_table()
+    node = load_cloud_config(write(cfg_dir, table, "cloud.toml")).nodes[0]
+    edit(table, "nodes[0].ridge", 0.0)
+    with pytest.raises(ConfigError) as from_file:
+        load_cloud_config(write(cfg_dir, table, "bad.toml"))
+    with pytest.raises(ConfigError) as from_change:
+        node.with_changes({"ridge": 0.0}, origin="set-params")
+    assert from_file.value.key == "nodes[0].ridge" and from_change.value.key == "ridge"
+    assert from_file.value.problem == from_change.value.problem
 
 
 # --- key files ---------------------------------------------------------------------------------
