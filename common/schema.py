@@ -37,14 +37,18 @@ import tomllib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import Any, ClassVar, Protocol, TypeVar
 
 from common.errors import DpccsError
 
-if TYPE_CHECKING:
-    from _typeshed import DataclassInstance
 
-_D = TypeVar("_D", bound="DataclassInstance")
+class DataclassInstance(Protocol):
+    """Any dataclass instance (as ``_typeshed``'s, which exists only for type checkers)."""
+
+    __dataclass_fields__: ClassVar[dict[str, dataclasses.Field[Any]]]
+
+
+_D = TypeVar("_D", bound=DataclassInstance)
 _T = TypeVar("_T")
 
 

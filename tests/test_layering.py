@@ -14,7 +14,9 @@ Rules so far:
 * each product package imports only the project packages below it
   (:data:`MAY_IMPORT`): in particular none imports the lab;
 * the fake drive, which runs beside the edge daemon, needs nothing beyond the
-  standard library, whatever it imports on the way.
+  standard library, whatever it imports on the way;
+* every file ``docs/architecture.md`` names exists, and its concept map names
+  the file of each concept of the paper, so the map cannot rot.
 
 ``common`` staying free of numpy at import time is checked by running it, in
 ``tests/test_common_light.py``.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 import subprocess
 import sys
 from collections.abc import Iterable, Mapping
@@ -43,6 +46,26 @@ MAY_IMPORT: Mapping[str, frozenset[str]] = {
 }
 #: Modules that must run with the standard library alone (they run on the edge board).
 STDLIB_ONLY = ("lab.fake_drive",)
+#: The page with the import rule and the map from each concept to its file.
+ARCHITECTURE = REPO / "docs" / "architecture.md"
+#: Files the concept map must name: one per concept of the paper and the system.
+CONCEPT_FILES = frozenset(
+    {
+        "cloud_pool/ddpc/window.py",  # Hankel window
+        "cloud_pool/ddpc/predictor.py",  # eqs. 14-15
+        "cloud_pool/ddpc/control.py",  # eq. 17
+        "cloud_pool/ddpc/excitation.py",  # enough data?
+        "cloud_pool/switching.py",  # the PID -> DDPC switch
+        "common/compensator.py",  # the compensator
+        "common/bind.py",  # the bind table
+        "common/session.py",  # bind renewal at the edge
+        "common/guard.py",  # the safety guard
+        "common/protocol.py",  # the wire protocol
+        "common/schema.py",  # the schema engine
+        "common/errors.py",  # the local errors' base
+        "telemetry/sink.py",  # telemetry
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -179,6 +202,24 @@ def non_stdlib(graph: Graph, start: str) -> list[str]:
     return found
 
 
+def named_paths(markdown: str) -> set[str]:
+    """Every repository path a Markdown page names in backticks (``pkg/mod.py``, ``pkg/``).
+
+    A path is a backticked word with a ``/`` that ends in a file suffix or a ``/``;
+    absolute paths (outside the repository) are left out.
+    """
+    found = set()
+    for word in re.findall(r"`([^`\s]+)`", markdown):
+        if "/" in word and not word.startswith("/") and re.search(r"(\.\w+|/)$", word):
+            found.add(word)
+    return found
+
+
+def missing_paths(root: Path, markdown: str) -> list[str]:
+    """The paths :func:`named_paths` finds that do not exist under ``root``."""
+    return sorted(p for p in named_paths(markdown) if not (root / p).exists())
+
+
 # --- the project ------------------------------------------------------------------------
 
 
@@ -226,6 +267,18 @@ def test_the_fake_drive_loads_only_the_standard_library_when_run() -> None:
     assert "lab" in loaded  # the probe saw the import happen
     foreign = loaded - set(sys.stdlib_module_names) - set(PACKAGES) - {"_virtualenv"}
     assert foreign == set()
+
+
+def test_every_path_the_architecture_page_names_exists() -> None:
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    assert len(named_paths(text)) > 30  # the reader found the map's paths
+    assert missing_paths(REPO, text) == []
+
+
+def test_the_concept_map_names_the_file_of_each_concept() -> None:
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    concept_map = text.partition("## Where each concept lives")[2].partition("\n## ")[0]
+    assert CONCEPT_FILES - named_paths(concept_map) == set()
 
 
 # --- the checks can fail ----------------------------------------------------------------
@@ -286,3 +339,13 @@ def test_a_planted_heavy_import_behind_the_fake_drive_is_reported(tmp_path: Path
     assert non_stdlib(build_graph(root, ("lab",)), "lab.fake_drive") == [
         "lab.plant:4 imports numpy"
     ]
+
+
+def test_a_planted_stale_path_on_the_page_is_reported(tmp_path: Path) -> None:
+    root = plant_tree(tmp_path, {"common/bind.py": ""})
+    page = (
+        "| bind | `common/bind.py` |\n| window | `cloud_pool/hankel.py` (moved) |\n"
+        "| docs | `docs/gone.md`, `lab/` |\n"
+        "| not paths | `N`, `2N + j`, `/etc/dpccs/cloud.toml` |\n"
+    )
+    assert missing_paths(root, page) == ["cloud_pool/hankel.py", "docs/gone.md", "lab/"]
