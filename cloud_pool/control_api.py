@@ -19,9 +19,10 @@ A bad request (not JSON, unknown command, wrong argument, a parameter out of
 range) gets an error response and the connection stays usable; nothing an
 operator sends can stop the pool except ``stop``.
 
-``set-params`` checks each key exactly as the configuration file does (the same
-field specs and cross-key rules of :class:`common.config.NodeConfig`), so a value
-the config file would refuse is refused here with the same message.
+``set-params`` and ``set-reference`` go through
+:meth:`common.config.NodeConfig.with_changes`: each key is checked exactly as
+the configuration file does (the same field specs and cross-key rules), so a
+value the config file would refuse is refused here with the same message.
 
 Limits: a request line is at most :data:`MAX_LINE` bytes and JSON nested at most
 :data:`MAX_DEPTH` deep (deeper gets an error response, not a traceback); at most
@@ -50,7 +51,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
-from common.config import CloudConfig, ConfigError, NodeConfig, changed_keys
+from common.config import FIXED_NODE_KEYS, CloudConfig, ConfigError, NodeConfig, changed_keys
+from common.schema import keys_of
 
 log = logging.getLogger(__name__)
 
@@ -63,8 +65,6 @@ IDLE_TIMEOUT_S = 30.0
 #: Deepest JSON nesting of a request: json's recursive decoder would otherwise
 #: raise RecursionError (about 1,000 levels), and no command needs more than 3.
 MAX_DEPTH = 32
-#: Keys ``set-params`` refuses: they identify the node or must match its edge.
-FIXED_KEYS = frozenset({"id", "key_id", "key_file", "sample_period_s"})
 
 _PEERCRED = struct.Struct("3i")  # pid, uid, gid
 
@@ -85,62 +85,6 @@ class Operator(Protocol):
     def request_stop(self) -> None: ...
 
 
-class _Source:
-    """Stands for the configuration file in :class:`ConfigError` messages of ``set-params``."""
-
-    file = Path("set-params")
-
-    def error(self, key: str, problem: str) -> ConfigError:
-        return ConfigError("set-params", key, problem)
-
-
-def _toml_names() -> dict[str, dataclasses.Field[Any]]:
-    out: dict[str, dataclasses.Field[Any]] = {}
-    for f in dataclasses.fields(NodeConfig):
-        if "spec" in f.metadata:
-            out[f.metadata.get("toml") or f.name] = f
-    return out
-
-
-def settable_keys() -> list[str]:
-    """The node keys ``set-params`` accepts (the config file's names)."""
-    return sorted(set(_toml_names()) - FIXED_KEYS)
-
-
-def apply_node_params(node: NodeConfig, params: Mapping[str, object]) -> NodeConfig:
-    """A node's configuration with ``params`` applied, checked as the config file is.
-
-    Parameters
-    ----------
-    node
-        The current configuration.
-    params
-        Config-file key names (``lambda``, ``horizon``, ``pid_kp`` ...) and values.
-
-    Raises
-    ------
-    ConfigError
-        Naming the key and what is allowed; nothing is applied then.
-    """
-    if not params:
-        raise ConfigError("set-params", "", "no key=value given")
-    names = _toml_names()
-    source = _Source()
-    changes: dict[str, object] = {}
-    for key, value in params.items():
-        f = names.get(key)
-        if f is None or key in FIXED_KEYS:
-            why = "cannot change at run time" if key in FIXED_KEYS else "unknown key"
-            allowed = ", ".join(settable_keys())
-            raise ConfigError("set-params", key, f"{why}; allowed keys: {allowed}")
-        # The config module's own field spec: same types, ranges and messages.
-        changes[f.name] = f.metadata["spec"].parse(value, source, key)
-    updated = dataclasses.replace(node, **changes)  # type: ignore[arg-type]
-    for key, problem in updated._check():
-        raise ConfigError("set-params", key, problem)
-    return updated
-
-
 @dataclasses.dataclass(frozen=True, slots=True)
 class ReloadPlan:
     """What a reload (SIGHUP) of the pool's configuration file does.
@@ -153,7 +97,7 @@ class ReloadPlan:
         Those keys, as ``nodes[id=N].key``.
     not_applied
         Changed keys that need a restart: every key outside ``[[nodes]]``, a
-        node's :data:`FIXED_KEYS`, and nodes added or removed.
+        node's :data:`~common.config.FIXED_NODE_KEYS`, and nodes added or removed.
     """
 
     nodes: Mapping[int, NodeConfig]
@@ -185,21 +129,15 @@ def plan_reload(
     for node_id in sorted(nodes.keys() & new_nodes.keys()):
         old = nodes[node_id]
         keys = changed_keys(old, new_nodes[node_id])
-        fixed = [k for k in keys if k in FIXED_KEYS]
-        live = [k for k in keys if k not in FIXED_KEYS]
+        fixed = [k for k in keys if k in FIXED_NODE_KEYS]
+        live = [k for k in keys if k not in FIXED_NODE_KEYS]
         not_applied += [f"nodes[id={node_id}].{k}" for k in fixed]
         if live:
-            names = _toml_names()
+            names = keys_of(NodeConfig)
             kept = {names[k].name: getattr(old, names[k].name) for k in fixed}
             apply[node_id] = dataclasses.replace(new_nodes[node_id], **kept)
             applied += [f"nodes[id={node_id}].{k}" for k in live]
     return ReloadPlan(apply, tuple(applied), tuple(not_applied))
-
-
-def params_view(node: NodeConfig) -> dict[str, Any]:
-    """A node's settable keys and values, JSON-ready."""
-    names = _toml_names()
-    return {key: getattr(node, names[key].name) for key in settable_keys()}
 
 
 class CommandHandler:

@@ -49,6 +49,7 @@ from pathlib import Path
 from common.compensator import Compensator
 from common.config import ConfigError, EdgeConfig, changed_keys
 from common.epoch import EpochFileError, advance_epoch_file
+from common.errors import DpccsError
 from common.guard import SafetyGuard
 from common.notify import Notifier
 from common.pid import Pid
@@ -92,7 +93,7 @@ _NOTABLE_STATUS = (
 LIVE_TABLES = frozenset({"fallback"})
 
 
-class StartupError(Exception):
+class StartupError(DpccsError):
     """The daemon cannot start; the message is one line naming what and why."""
 
 
