@@ -35,6 +35,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from common.compensator import CompensatorPolicy
+from common.config import ConfigError
 from lab.experiment import run_experiment
 from lab.harness import RunError
 from lab.scenario import (
@@ -51,7 +52,7 @@ from lab.scenario import (
     read_back,
     run_plan,
 )
-from lab.wan.profiles import PROFILES
+from lab.wan.profiles import PROFILES, load_profiles
 from telemetry.analyze import write_plots
 
 #: Plants the demo runs, its length and its delay profile (``make demo``).
@@ -90,7 +91,14 @@ def demo_plan(args: argparse.Namespace) -> RunPlan:
                 reference_steps=((change_at, SECOND_REFERENCES_M[i % 3]),),
             )
         )
-    return RunPlan(tuple(nodes), args.duration, args.seed, args.plant_config, args.out)
+    return RunPlan(
+        tuple(nodes),
+        args.duration,
+        args.seed,
+        args.plant_config,
+        args.out,
+        profile_file=args.profile_file,
+    )
 
 
 def _fmt(value: float | None, spec: str, scale: float = 1.0) -> str:
@@ -276,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
         "  dpccs demo --profile lossy --nodes 2    5 % bursty loss\n"
         "  dpccs demo --profile outage             a 5 s blackout 20 s in\n"
         "  dpccs demo --compensator off            apply element 0 whatever the delay\n"
+        "  dpccs demo --profile-file my.toml       your own link (docs/wan.md, 'Profile files')\n"
         "  dpccs demo --viewer                     watch it live in the Rerun viewer",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -289,14 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="seconds of control after the plants start (default: 60)",
     )
-    demo.add_argument(
-        "--profile",
-        default=DEFAULT_PROFILE,
-        choices=sorted(PROFILES),
-        metavar="NAME",
-        help="WAN delay/loss profile (default: %(default)s; 'dpccs-wan --list-profiles' "
-        "describes each: " + ", ".join(sorted(PROFILES)) + ")",
-    )
+    add_profile_arguments(demo)
     demo.add_argument(
         "--plant-config",
         type=Path,
@@ -373,6 +375,56 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--profile NAME`` and ``--profile-file FILE`` of the demo."""
+    parser.add_argument(
+        "--profile",
+        metavar="NAME",
+        help=f"WAN delay/loss profile (default: {DEFAULT_PROFILE}, or the only profile of "
+        "--profile-file; 'dpccs-wan --list-profiles' describes each: "
+        + ", ".join(sorted(PROFILES))
+        + ")",
+    )
+    parser.add_argument(
+        "--profile-file",
+        type=Path,
+        metavar="FILE",
+        help="TOML file of your own delay profiles ([profile.NAME] tables, docs/wan.md); "
+        "--profile may then name one of them",
+    )
+
+
+def chosen_profile(name: str | None, path: Path | None, default: str) -> str:
+    """The profile ``--profile`` / ``--profile-file`` select, checked before anything starts.
+
+    Without ``name``: the file's only profile, else ``default``.
+
+    Raises
+    ------
+    ValueError
+        The file cannot be read or is invalid, holds several profiles and none was
+        named, or no profile has that name (one line, naming the file and the key).
+    """
+    profiles = dict(PROFILES)
+    if path is not None:
+        try:
+            defined = load_profiles(path)
+        except ConfigError as err:
+            raise ValueError(str(err)) from None
+        profiles.update(defined)
+        if name is None and len(defined) > 1:
+            raise ValueError(
+                f"{path} defines {len(defined)} profiles; choose one with --profile: "
+                + ", ".join(defined)
+            )
+        if name is None:
+            name = next(iter(defined))
+    name = default if name is None else name
+    if name not in profiles:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(profiles)}")
+    return name
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``dpccs``; returns the exit status."""
     args = build_parser().parse_args(argv)
@@ -380,6 +432,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return run_experiment(args)
     if args.plant_config is not None and not args.plant_config.is_file():
         print(f"dpccs demo: error: no plant file {args.plant_config}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        args.profile = chosen_profile(args.profile, args.profile_file, DEFAULT_PROFILE)
+    except ValueError as err:
+        print(f"dpccs demo: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     return run_demo(args)
 

@@ -117,6 +117,11 @@ class NodePlan:
         cloud.toml ``delay_aware`` (the delay-aware DDPC variant).
     pid_only
         Keep the node on its bootstrap PID (``dpccs-ctl set-mode NODE pid``).
+    tuning
+        cloud.toml ``[[nodes]]`` keys in place of the demo's DDPC settings
+        (:data:`HORIZON_N`, :data:`COLUMNS_J`, :data:`LAMBDA`, the dithers): every
+        key it leaves out keeps the product's default (:mod:`lab.tunings`).
+        ``None``: the demo's settings.
     """
 
     node_id: int
@@ -128,11 +133,16 @@ class NodePlan:
     step_at_switch_m: float | None = None
     delay_aware: bool = False
     pid_only: bool = False
+    tuning: TomlTable | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class RunPlan:
-    """A run: its nodes, how long, the seeds, the plant and where things go."""
+    """A run: its nodes, how long, the seeds, the plant and where things go.
+
+    ``profile_file`` is a TOML file of delay profiles (docs/wan.md) the emulators
+    read besides the built-in ones: a node's ``profile`` may name one of its profiles.
+    """
 
     nodes: tuple[NodePlan, ...]
     duration_s: float
@@ -140,6 +150,7 @@ class RunPlan:
     plant_config: Path | None
     out_dir: Path
     connect_url: str | None = None
+    profile_file: Path | None = None
 
 
 # --- configuration files ----------------------------------------------------------------
@@ -149,22 +160,28 @@ def _key_path(work: Path, node: NodePlan) -> Path:
     return work / f"node-{node.node_id}.key"
 
 
+def _demo_tuning(node: NodePlan) -> TomlTable:
+    return {
+        "horizon": HORIZON_N,
+        "columns": COLUMNS_J,
+        "lambda": LAMBDA,
+        # The paper's plain PID has no excitation; the others need it to switch.
+        "dither_rad": 0.0 if node.pid_only else DITHER_RAD,
+        "ddpc_dither_rad": 0.0 if node.pid_only else DDPC_DITHER_RAD,
+    }
+
+
 def _cloud_toml(plan: RunPlan, work: Path, port: int) -> Path:
     nodes: list[TomlTable] = [
         {
             "id": node.node_id,
             "key_id": node.node_id,
             "key_file": _key_path(work, node),
-            "horizon": HORIZON_N,
-            "columns": COLUMNS_J,
-            "lambda": LAMBDA,
-            # The paper's plain PID has no excitation; the others need it to switch.
-            "dither_rad": 0.0 if node.pid_only else DITHER_RAD,
-            "ddpc_dither_rad": 0.0 if node.pid_only else DDPC_DITHER_RAD,
             "delay_aware": node.delay_aware,
             "u_min_rad": -U_LIMIT_RAD,
             "u_max_rad": U_LIMIT_RAD,
             "reference_m": node.reference_m,
+            **(_demo_tuning(node) if node.tuning is None else node.tuning),
         }
         for node in plan.nodes
     ]
@@ -264,6 +281,20 @@ def print_progress(elapsed: float, status: dict[str, Any]) -> None:
     print(_progress_line(elapsed, status), flush=True)
 
 
+def relay_argv(plan: RunPlan, profile: str, index: int, cloud_port: int) -> list[str]:
+    """The command line of the run's ``index``-th emulator, the one for ``profile``.
+
+    Each emulator is its own NAT with its own public address (127.0.0.2 + index)
+    and its own seed.
+    """
+    argv = [console_script("dpccs-wan"), "--inside", "127.0.0.1:0"]
+    argv += ["--cloud", f"127.0.0.1:{cloud_port}", "--outside-host", f"127.0.0.{2 + index}"]
+    argv += ["--profile", profile, "--seed", str(plan.seed + index)]
+    if plan.profile_file is not None:
+        argv += ["--profile-file", str(plan.profile_file)]
+    return argv
+
+
 async def _scenario(
     plan: RunPlan, procs: Processes, work: Path, progress: Progress | None
 ) -> RunResult:
@@ -292,15 +323,7 @@ async def _scenario(
     # One emulator per profile, each its own NAT with its own public address.
     relays: dict[str, tuple[Child, tuple[str, int]]] = {}
     for i, profile in enumerate(sorted({n.profile for n in plan.nodes})):
-        argv = [
-            console_script("dpccs-wan"),
-            "--inside",
-            "127.0.0.1:0",
-            "--cloud",
-            f"127.0.0.1:{port}",
-        ]
-        argv += ["--outside-host", f"127.0.0.{2 + i}", "--profile", profile]
-        argv += ["--seed", str(plan.seed + i)]
+        argv = relay_argv(plan, profile, i, port)
         relays[profile] = await _relay(procs, f"wan-{profile}", argv)
 
     for node in plan.nodes:
