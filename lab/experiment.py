@@ -234,7 +234,7 @@ def batches(
     return out_batches
 
 
-def _signals(rec: Recording, node_id: int, ts: float) -> tuple[FloatArray, ...] | None:
+def node_signals(rec: Recording, node_id: int, ts: float) -> tuple[FloatArray, ...] | None:
     """``(t, y, r, u)`` of a node on common samples, t from its first sample."""
     got = [rec.quantity(node_id, name) for name in ("y", "r", "u")]
     if any(q is None or q.k is None or q.k.size == 0 for q in got):
@@ -309,7 +309,7 @@ def run_batch(batch: Batch, into: Collected) -> None:
     ts = rec.sample_period_s or defaults.SAMPLE_PERIOD_S
     nominal_switch = (2 * HORIZON_N + COLUMNS_J - 1) * ts
     for s in summaries:
-        signals = _signals(rec, s.node_id, ts)
+        signals = node_signals(rec, s.node_id, ts)
         switched = nominal_switch if s.label == "pid" else s.switched_to_ddpc_at_s
         if s.label == "switch-step":
             switched = None  # its reference changes at the switch: the step figures tell
@@ -665,6 +665,50 @@ def git_revision() -> str:
     except (OSError, subprocess.CalledProcessError):
         return "unknown (not a git checkout)"
     return f"{head.strip()}{' with uncommitted changes' if dirty.strip() else ''}"
+
+
+@dataclass(frozen=True, slots=True)
+class Provenance:
+    """Where a results.md came from: the command, the commit, the machine's load, the time.
+
+    Made by :meth:`start` before the run writes anything (afterwards the run's own
+    outputs would mark the tree as changed).
+    """
+
+    command: str
+    revision: str
+    started_monotonic: float
+    load_at_start: float
+
+    @classmethod
+    def start(cls, command: str) -> Provenance:
+        """Note the command, this checkout's commit and the load, now."""
+        return cls(command, git_revision(), time.monotonic(), os.getloadavg()[0])
+
+    def elapsed_s(self) -> float:
+        """Wall-clock seconds since :meth:`start`."""
+        return time.monotonic() - self.started_monotonic
+
+    def markdown(self) -> str:
+        """The results' first paragraph: command, date, machine, load, commit, wall time."""
+        now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+        return (
+            f"Produced by `{self.command}` on {now} ({platform.node()}, {os.cpu_count()} "
+            f"CPUs, load average {self.load_at_start:.1f} at the start and "
+            f"{os.getloadavg()[0]:.1f} at the end; commit {self.revision}), in "
+            f"{self.elapsed_s() / 60:.1f} minutes of wall-clock time."
+        )
+
+    def as_json(self) -> dict[str, Any]:
+        """The same for results.json."""
+        return {
+            "command": self.command,
+            "revision": self.revision,
+            "host": platform.node(),
+            "cpus": os.cpu_count(),
+            "load_average": [self.load_at_start, os.getloadavg()[0]],
+            "wall_s": self.elapsed_s(),
+        }
 
 
 def results_markdown(

@@ -15,7 +15,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.config import NodeConfig, load_cloud_config
+from common.compensator import CompensatorPolicy
+from common.config import CompensatorConfig, NodeConfig, load_cloud_config
 from lab.harness import TomlTable, TomlValue, write_cloud_toml, write_key
 
 #: Inputs of the node the experiments run (within the fake drive's 45-degree stop).
@@ -71,6 +72,11 @@ TUNINGS: Mapping[str, Tuning] = {t.name: t for t in (SHIPPED, PAPER_PLAIN, PID_O
 
 #: How much heavier the conservative tuning weighs the input.
 CONSERVATIVE_LAMBDA_FACTOR = 10.0
+
+
+def shipped_policy() -> CompensatorPolicy:
+    """The edge's compensator policy when edge.toml names none."""
+    return CompensatorConfig().policy
 
 
 def resolve(tuning: Tuning, sample_period_s: float | None = None) -> NodeConfig:

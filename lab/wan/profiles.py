@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import os
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NoReturn, TypeVar
@@ -493,3 +493,29 @@ def get_profile(name: str, path: str | os.PathLike[str] | None = None) -> Profil
     if name not in profiles:
         raise ValueError(f"unknown profile {name!r}; known: {', '.join(profiles)}")
     return profiles[name]
+
+
+def select_profiles(
+    names: Sequence[str] | None,
+    path: str | os.PathLike[str] | None,
+    default: Sequence[str],
+) -> dict[str, Profile]:
+    """The profiles an experiment runs, by name: built in or defined in the file at ``path``.
+
+    Without ``names``: ``default``, then every profile the file defines.
+
+    Raises
+    ------
+    ConfigError
+        If the file is invalid.
+    ValueError
+        If a name is unknown (the message lists the known ones).
+    """
+    known = dict(PROFILES)
+    defined = {} if path is None else load_profiles(path)
+    known.update(defined)
+    wanted = list(names) if names is not None else [*default, *defined]
+    unknown = [n for n in wanted if n not in known]
+    if unknown:
+        raise ValueError(f"unknown profile {unknown[0]!r}; known: {', '.join(known)}")
+    return {n: known[n] for n in dict.fromkeys(wanted)}
