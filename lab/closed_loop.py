@@ -29,6 +29,7 @@ each experiment check.
 from __future__ import annotations
 
 import heapq
+import logging
 import math
 import random
 import tempfile
@@ -57,6 +58,8 @@ FloatArray = npt.NDArray[np.float64]
 _NS = 1_000_000_000
 #: Arrivals at the pool within this much of each other share one worker cycle.
 CYCLE_NS = 1_000_000
+#: How long a worker cycle takes on the simulated clock, unless told otherwise.
+CLOUD_COMPUTE_S = 0.001
 _CLOUD = NetTuple("198.51.100.1", 5000)
 _EDGE_HOST = "192.0.2.1"
 _EDGE_PORT0 = 40000
@@ -170,6 +173,15 @@ class _Loop:
         self.steps = sorted(case.steps)
 
 
+def quiet_pool_log() -> None:
+    """Keep the pool's per-event log lines (guard take-overs, switches) off stderr.
+
+    In-process, hundreds of loops share one process and the experiments count
+    those events themselves; errors still show.
+    """
+    logging.getLogger("cloud_pool").setLevel(logging.ERROR)
+
+
 def _write_configs(cases: Sequence[LoopCase], work: Path, ts_s: float) -> tuple[Path, list[Path]]:
     nodes: list[TomlTable] = []
     edges: list[Path] = []
@@ -218,7 +230,7 @@ def run_loops(
     duration_s: float,
     *,
     sample_period_s: float = 0.02,
-    cloud_compute_s: float = 0.001,
+    cloud_compute_s: float = CLOUD_COMPUTE_S,
     progress: Callable[[float], None] | None = None,
 ) -> list[LoopTrace]:
     """Run every case as one node of one pool, side by side, for ``duration_s``.
@@ -391,6 +403,12 @@ def _trace(loop: _Loop) -> LoopTrace:
         guard_entries=getattr(counters, "guard_entries", 0),
         fallback_entries=counters.fallback_entries,
     )
+
+
+def ddpc_at(trace: LoopTrace, at_s: float) -> bool:
+    """Whether the edge applied DDPC at the tick of ``at_s``."""
+    k = min(int(np.searchsorted(trace.t, at_s - 1e-9)), len(trace.t) - 1)
+    return bool(trace.mode[k] == Mode.DDPC.value)
 
 
 def step_figures(trace: LoopTrace, at_s: float, noise_std_m: float = 0.0) -> StepFigures:

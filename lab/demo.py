@@ -33,11 +33,14 @@ import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from common.compensator import CompensatorPolicy
 from common.config import ConfigError
+from lab.delay_sweep import run_delay
 from lab.experiment import run_experiment
 from lab.harness import RunError
+from lab.robustness import run_robustness
 from lab.scenario import (
     END_MARGIN_M,
     EXIT_CHECK,
@@ -372,7 +375,160 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="a short smoke run: one seed, 20 s, only paper-beijing-17h besides the delay table",
     )
+    paper.add_argument(
+        "--profile-file",
+        type=Path,
+        metavar="FILE",
+        help="TOML file of your own delay profiles (docs/wan.md): each is compared as one "
+        "more profile",
+    )
+    _robustness_parser(which)
+    _delay_parser(which)
     return parser
+
+
+def _seeds(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 50:
+        raise argparse.ArgumentTypeError(f"must be 0..50, got {text}")
+    return value
+
+
+def _robustness_parser(which: Any) -> None:
+    robustness = which.add_parser(
+        "robustness",
+        help="plants x networks x seeds for the shipped DDPC, the paper's plain DDPC and PID: "
+        "pass or fail per cell",
+        description="Run, in-process (the product's edge and pool cores on a simulated "
+        "clock), a matrix of plants (sensor noise 0 / 0.5 / 1 / 2 mm, a ball starting 15 cm "
+        "off, a slow rate-limited servo, a lighter and a heavier ball) x networks (two of the "
+        "paper's profiles, lossy, slow) x seeds, for each controller tuning, plus a "
+        "deliberately wrong cloud that only the edge's guard can survive; then a few cells "
+        "again as real processes. Each loop steps the reference by 5 cm 20 s after its "
+        "window is full. Writes DIR/results.md (a verdict per cell and the figures behind "
+        "it), DIR/results.json, DIR/fig-steps.png and DIR/real/. The full matrix takes "
+        "about 5-10 minutes on a quiet core plus about 3 minutes of real processes. "
+        "Exit status: 0 every cell of the first controller passed; 3 one failed; 1 a real "
+        "process failed; 2 a wrong command line. docs/experiments.md explains the verdicts.",
+        epilog="examples:\n"
+        "  dpccs experiment robustness --quick        2 seeds, 3 plants, 2 networks, no real "
+        "processes\n"
+        "  dpccs experiment robustness                the full matrix, 5 seeds\n"
+        "  dpccs experiment robustness --controllers shipped,demo --plants noise-1mm\n"
+        "  dpccs experiment robustness --profile-file my.toml --networks my-link",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    robustness.add_argument(
+        "--out",
+        type=Path,
+        default=Path("robustness-out"),
+        metavar="DIR",
+        help="output directory (default: robustness-out/)",
+    )
+    robustness.add_argument(
+        "--seeds", type=_count, metavar="N", help="seeds per cell (default: 5; 2 with --quick)"
+    )
+    robustness.add_argument(
+        "--controllers",
+        metavar="A,B",
+        help="named tunings (lab/tunings.py: shipped, paper, pid, demo, and NAME-conservative; "
+        "default: shipped,paper,pid); the first is the one the exit status judges",
+    )
+    robustness.add_argument(
+        "--plants",
+        metavar="A,B",
+        help="plant rows (default: all; noise-0, noise-0.5mm, noise-1mm, noise-2mm, "
+        "far-start, slow-servo, light-ball, heavy-ball)",
+    )
+    robustness.add_argument(
+        "--networks",
+        metavar="A,B",
+        help="delay profiles, built in or from --profile-file (default: paper-beijing-8h, "
+        "paper-beijing-17h, lossy, slow, then every profile of --profile-file)",
+    )
+    robustness.add_argument(
+        "--profile-file", type=Path, metavar="FILE", help="TOML file of your own delay profiles"
+    )
+    robustness.add_argument(
+        "--real-seeds",
+        type=_seeds,
+        metavar="N",
+        help="seeds of the real-process cells (default: 2; 0 with --quick; 0: none)",
+    )
+    robustness.add_argument(
+        "--no-wrong-cloud", action="store_true", help="leave out the deliberately wrong cloud"
+    )
+    robustness.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke run: 2 seeds, plants noise-0, noise-1mm, far-start, networks "
+        "paper-beijing-17h and slow, no real processes",
+    )
+
+
+def _delay_parser(which: Any) -> None:
+    delay = which.add_parser(
+        "delay",
+        help="step IAE, ISE and overshoot against the round trip, per compensator policy",
+        description="Sweep the round trip, in-process (the product's edge and pool cores on "
+        "a simulated clock): constant round trips (d + 0.3) Ts for d = 0..12, half each way, "
+        "and jittered profiles, for the compensator policies off, paper, aligned, aligned + "
+        "delay-aware DDPC, and the latter with a hand-sized horizon N + d, for the shipped "
+        "tuning and a conservative one (lambda x10); then a few points again as real "
+        "processes through dpccs-wan. Writes DIR/results.md (where each policy stays within "
+        "1.2x and 1.5x of the zero-delay IAE, computed from the run), DIR/results.json, "
+        "DIR/fig-iae-vs-round-trip.png and DIR/real/. The full sweep takes about 5-10 "
+        "minutes on a quiet core plus about 1 minute of real processes. Exit status: 0 done; "
+        "1 a real process failed; 2 a wrong command line.",
+        epilog="examples:\n"
+        "  dpccs experiment delay --quick            d = 0, 4, 8, 12; 2 seeds; slow; no real "
+        "processes\n"
+        "  dpccs experiment delay                    the full sweep, 5 seeds\n"
+        "  dpccs experiment delay --tunings demo --delays 0,2,4,6\n"
+        "  dpccs experiment delay --profile-file my.toml",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    delay.add_argument(
+        "--out",
+        type=Path,
+        default=Path("delay-out"),
+        metavar="DIR",
+        help="output directory (default: delay-out/)",
+    )
+    delay.add_argument(
+        "--seeds", type=_count, metavar="N", help="seeds per point (default: 5; 2 with --quick)"
+    )
+    delay.add_argument(
+        "--tunings",
+        metavar="A,B",
+        help="named tunings (lab/tunings.py; default: shipped,shipped-conservative); the "
+        "real-process points run the first",
+    )
+    delay.add_argument(
+        "--delays",
+        metavar="D,D",
+        help="round trips in ticks d, (d + 0.3) Ts each; must include 0 (default: 0..12)",
+    )
+    delay.add_argument(
+        "--profiles",
+        metavar="A,B",
+        help="jittered profiles, built in or from --profile-file (default: "
+        "paper-beijing-17h, paper-guangzhou-17h, slow, then every profile of --profile-file)",
+    )
+    delay.add_argument(
+        "--profile-file", type=Path, metavar="FILE", help="TOML file of your own delay profiles"
+    )
+    delay.add_argument(
+        "--real-seeds",
+        type=_seeds,
+        metavar="N",
+        help="seeds of the real-process points (default: 1; 0 with --quick; 0: none)",
+    )
+    delay.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke run: d = 0, 4, 8, 12, 2 seeds, profile slow, no real processes",
+    )
 
 
 def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
@@ -427,9 +583,13 @@ def chosen_profile(name: str | None, path: Path | None, default: str) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``dpccs``; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     if args.command == "experiment":
-        return run_experiment(args)
+        # The results name the command that made them.
+        args.argv = argv[argv.index(args.experiment) + 1 :]
+        run = {"paper": run_experiment, "robustness": run_robustness, "delay": run_delay}
+        return run[args.experiment](args)
     if args.plant_config is not None and not args.plant_config.is_file():
         print(f"dpccs demo: error: no plant file {args.plant_config}", file=sys.stderr)
         return EXIT_USAGE

@@ -30,8 +30,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from common.protocol import Mode
-from lab.closed_loop import LoopCase, LoopTrace, run_loops, step_figures, step_figures_of
+from lab.closed_loop import (
+    LoopCase,
+    LoopTrace,
+    ddpc_at,
+    quiet_pool_log,
+    run_loops,
+    step_figures,
+    step_figures_of,
+)
 from lab.experiment import Provenance, cell, spread
 from lab.fake_cloud import WRONG_KINDS
 from lab.harness import Interrupted
@@ -99,8 +106,8 @@ class PlantCase:
 
     def params(self, seed: int) -> BallBeamParams:
         """The plant of one loop (``seed`` seeds its sensor noise)."""
-        base: dict[str, Any] = {"substep": SUBSTEP_S, "initial_position": R0_M}
-        return BallBeamParams(**{**base, **self.overrides, "seed": seed})
+        params: dict[str, Any] = {"substep": SUBSTEP_S, **self.overrides, "seed": seed}
+        return BallBeamParams(**params)
 
     @property
     def noise_std_m(self) -> float:
@@ -116,7 +123,8 @@ def _noisy(mm: float) -> PlantCase:
     )
 
 
-#: The paper's ball at rest on the reference with an ideal sensor, then one change at a time.
+#: The paper's ball-beam with an ideal sensor, the ball at rest at the plant's default start
+#: (0.1 m, 10 cm from the reference), then one change at a time.
 #: The ball's inertia stays the paper's J_b, so its mass changes the plant's gain
 #: m / (m + J_b / R^2) (0.714 for the paper's ball): x0.74 at 50 g, x1.22 at 300 g.
 PLANTS: tuple[PlantCase, ...] = (
@@ -181,7 +189,6 @@ def _record(
 ) -> RunRecord:
     fig = step_figures(trace, at_s, plant.noise_std_m)
     measured = step_figures_of(trace.t, trace.y, trace.r, at_s, plant.noise_std_m)
-    k = int(np.searchsorted(trace.t, at_s - 1e-9))
     return RunRecord(
         controller=controller,
         plant=plant.name,
@@ -198,7 +205,7 @@ def _record(
         end_contacts=trace.end_contacts,
         closest_to_end_mm=trace.closest_to_end_m * 1e3,
         first_ddpc_s=trace.first_ddpc_s,
-        ddpc_at_step=bool(trace.mode[k] == Mode.DDPC.value),
+        ddpc_at_step=ddpc_at(trace, at_s),
         guard_entries=trace.guard_entries,
         fallback_entries=trace.fallback_entries,
         measured_iae_mm_s=measured.iae_mm_s,
@@ -324,7 +331,7 @@ def _run_checks(r: RunRecord, noise: float, ddpc: bool) -> list[str]:
     if r.settle_s > SETTLE_LIMIT_S:
         failed.append(f"settling > {SETTLE_LIMIT_S:g} s")
     if r.final_mm > 2 * noise * 1e3 + FINAL_SLACK_MM:
-        failed.append("final |y - r| > 2 sigma + 1 mm")
+        failed.append("final error > 2σ + 1 mm")
     if ddpc and not r.ddpc_at_step:
         failed.append("not in DDPC at the step")
     return failed
@@ -694,6 +701,7 @@ def results_markdown(
 def write_step_figure(
     traces: StepTraces,
     controllers: Sequence[str],
+    plants: Sequence[PlantCase],
     network: str,
     out: Path,
 ) -> Path:
@@ -704,7 +712,7 @@ def write_step_figure(
     matplotlib.use("Agg")  # files only, no display
     import matplotlib.pyplot as plt
 
-    noisy = [p for p in PLANTS if p.name.startswith("noise-")]
+    noisy = [p for p in plants if p.name.startswith("noise-")] or list(plants[:1])
     fig, axes = plt.subplots(1, len(noisy), figsize=(4 * len(noisy), 4), sharey=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, plant in zip(np.atleast_1d(axes), noisy, strict=True):
@@ -720,7 +728,7 @@ def write_step_figure(
                 )
                 if c == 0 and i == 0:
                     ax.plot(t, r * 1e3, "k--", linewidth=0.8, label="r")
-        ax.set_title(f"{plant.description.split(',')[0]}")
+        ax.set_title(f"{plant.name}: {plant.noise_std_m * 1e3:g} mm noise", fontsize=10)
         ax.set_xlabel("time since the step, s")
     np.atleast_1d(axes)[0].set_ylabel("ball position (true), mm")
     np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower right")
@@ -780,6 +788,7 @@ def run_robustness(args: argparse.Namespace) -> int:
         wrong_cloud=not args.no_wrong_cloud,
     )
     out: Path = args.out
+    quiet_pool_log()
     command = " ".join(["dpccs experiment robustness", *args.argv])
     provenance = Provenance.start(command)
     out.mkdir(parents=True, exist_ok=True)
@@ -801,7 +810,7 @@ def run_robustness(args: argparse.Namespace) -> int:
     except Interrupted as err:
         print(f"dpccs experiment robustness: {err}; no results written", file=sys.stderr)
         return EXIT_PROCESS
-    figures = [write_step_figure(steps, controllers, next(iter(networks)), out)]
+    figures = [write_step_figure(steps, controllers, matrix.plants, next(iter(networks)), out)]
     text = results_markdown(provenance, matrix, records, real, figures, failures)
     (out / "results.md").write_text(text, encoding="utf-8")
     cells = verdicts(records)
