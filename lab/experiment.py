@@ -57,6 +57,7 @@ from lab.scenario import (
     END_MARGIN_M,
     EXIT_OK,
     EXIT_PROCESS,
+    EXIT_USAGE,
     HORIZON_N,
     LAMBDA,
     U_LIMIT_RAD,
@@ -67,7 +68,7 @@ from lab.scenario import (
     read_back,
     run_plan,
 )
-from lab.wan.profiles import PAPER_LOSS_RANGE, PAPER_TABLE, PROFILES
+from lab.wan.profiles import PAPER_LOSS_RANGE, PAPER_TABLE, get_profile, select_profiles
 from telemetry.analyze import Recording
 from telemetry.metrics import delay_stats
 
@@ -193,9 +194,17 @@ def write_plant(out: Path) -> Path:
 
 
 def batches(
-    out: Path, seeds: int, duration: float, profiles: Sequence[str], plant: Path
+    out: Path,
+    seeds: int,
+    duration: float,
+    profiles: Sequence[str],
+    plant: Path,
+    profile_file: Path | None = None,
 ) -> list[Batch]:
-    """Every batch of the experiment, in the order they run."""
+    """Every batch of the experiment, in the order they run.
+
+    ``profile_file`` defines profiles beyond the built-in ones (``profiles`` may name them).
+    """
     step_at = round(STEP_AT * duration, 1)
     out_batches = []
     for seed in range(1, seeds + 1):
@@ -216,7 +225,9 @@ def batches(
                     )
                 )
             name = f"s{seed}-{profile}"
-            plan = RunPlan(tuple(nodes), duration, seed, plant, out / "runs" / name)
+            plan = RunPlan(
+                tuple(nodes), duration, seed, plant, out / "runs" / name, profile_file=profile_file
+            )
             out_batches.append(Batch(name, seed, profile, plan))
         delay_nodes = tuple(
             NodePlan(
@@ -722,6 +733,7 @@ def results_markdown(
     load: tuple[float, float],
     figures: Sequence[Path],
     revision: str,
+    profile_file: Path | None = None,
 ) -> str:
     """``results.md``: set-up, delay table, controller tables, claims, figures, failures.
 
@@ -779,7 +791,8 @@ def results_markdown(
         "",
     ]
     for profile in profiles:
-        lines += [f"### `{profile}`", "", PROFILES[profile].description, ""]
+        description = get_profile(profile, profile_file).description
+        lines += [f"### `{profile}`", "", description, ""]
         lines += [_controller_table(collected.outcomes, profile, labels), ""]
         if profile == "outage":
             lines += [
@@ -903,13 +916,23 @@ def run_experiment(args: argparse.Namespace) -> int:
         if args.duration is not None
         else (QUICK_DURATION_S if args.quick else DEFAULT_DURATION_S)
     )
-    profiles = QUICK_PROFILES if args.quick else CONTROL_PROFILES
+    try:
+        profiles = list(
+            select_profiles(
+                None, args.profile_file, QUICK_PROFILES if args.quick else CONTROL_PROFILES
+            )
+        )
+    except ValueError as err:
+        print(f"dpccs experiment paper: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
     out: Path = args.out
     revision = git_revision()  # before any output lands in the tree
     out.mkdir(parents=True, exist_ok=True)
     command = f"dpccs experiment paper --out {out} --seeds {seeds} --duration {duration:g}"
     command += " --quick" if args.quick else ""
-    todo = batches(out, seeds, duration, profiles, write_plant(out))
+    if args.profile_file is not None:
+        command += f" --profile-file {args.profile_file}"
+    todo = batches(out, seeds, duration, profiles, write_plant(out), args.profile_file)
     print(f"{command}: {len(todo)} batches of {duration:g} s", flush=True)
     started = time.monotonic()
     load_start = os.getloadavg()[0]
@@ -931,6 +954,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         load=(load_start, os.getloadavg()[0]),
         figures=figures,
         revision=revision,
+        profile_file=args.profile_file,
     )
     (out / "results.md").write_text(text, encoding="utf-8")
     rows = []

@@ -21,8 +21,9 @@ from typing import Any
 
 import pytest
 
-from lab.demo import build_parser
-from lab.harness import console_script
+from lab.demo import DEFAULT_PROFILE, build_parser, chosen_profile, demo_plan, main
+from lab.harness import console_script, free_port
+from lab.scenario import relay_argv
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -138,9 +139,50 @@ def test_a_killed_child_fails_the_demo_and_nothing_is_left(tmp_path: Path, victi
 
 def test_the_demo_defaults_and_the_experiment_help() -> None:
     args = build_parser().parse_args(["demo"])
-    assert (args.nodes, args.duration, args.profile) == (3, 60.0, "paper-beijing-17h")
+    assert (args.nodes, args.duration, args.profile_file) == (3, 60.0, None)
+    assert chosen_profile(args.profile, args.profile_file, DEFAULT_PROFILE) == "paper-beijing-17h"
     assert (args.compensator, args.out) == ("aligned", Path("demo-out"))
     helped = subprocess.run(
         [console_script("dpccs"), "experiment", "paper", "--help"], capture_output=True, text=True
     )
     assert helped.returncode == 0 and "--quick" in helped.stdout
+
+
+def test_a_bad_profile_file_is_refused_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[profile.mine]\ndelay = { fixed_ms = -5 }\n")
+    two = tmp_path / "two.toml"
+    two.write_text('[profile.a]\ndelay = { fixed_ms = 5 }\n[profile.b]\nbase = "a"\n')
+    for argv, message in (
+        (["--profile-file", str(bad)], "bad.toml: profile.mine.delay"),
+        (["--profile-file", str(tmp_path / "none.toml")], "none.toml: cannot read"),
+        (["--profile-file", str(two)], "defines 2 profiles; choose one with --profile: a, b"),
+        (["--profile-file", str(two), "--profile", "c"], "unknown profile 'c'"),
+        (["--profile", "moon"], "unknown profile 'moon'"),
+    ):
+        assert main(["demo", *argv, "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("dpccs demo: error: ") and message in err, err
+        assert err.count("\n") == 1
+        assert not (tmp_path / "out").exists()  # refused before anything started
+
+
+def test_the_demo_hands_its_profile_file_to_the_wan_emulator(tmp_path: Path) -> None:
+    mine = tmp_path / "mine.toml"
+    mine.write_text(
+        '[profile.my-link]\ndescription = "mine"\ndelay = { low_ms = 75, high_ms = 95 }\n'
+    )
+    args = build_parser().parse_args(["demo", "--profile-file", str(mine), "--out", str(tmp_path)])
+    args.profile = chosen_profile(args.profile, args.profile_file, DEFAULT_PROFILE)
+    assert args.profile == "my-link"  # the file's only profile
+    plan = demo_plan(args)
+    assert {n.profile for n in plan.nodes} == {"my-link"}
+    # The emulator the run would start, started for real: it must know the file's profile.
+    argv = relay_argv(plan, "my-link", 0, free_port())
+    done = subprocess.run([*argv, "--duration", "0.2"], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("inside 127.0.0.1:")
+    summary = json.loads(done.stderr.rsplit("summary ", 1)[1])
+    assert summary["profile"] == "my-link"
