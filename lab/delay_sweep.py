@@ -405,23 +405,28 @@ def real_plans(
 
 
 def real_rows(
-    outcomes: Sequence[RealOutcome], of_node: Mapping[int, tuple[int, str]], points: Sequence[Point]
+    outcomes: Sequence[RealOutcome],
+    of_node: Mapping[int, tuple[int, str]],
+    points: Sequence[Point],
+    tuning: str,
 ) -> list[str]:
-    """results.md rows: each real-process point next to the in-process one."""
+    """results.md rows: each real-process point next to the in-process one of ``tuning``."""
     lines = [
-        "| d | round trip ms | policy | IAE mm·s in-process | IAE mm·s real | overshoot mm "
-        "in-process | overshoot mm real | end contacts in-process | end contacts real |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| d | round trip ms in-process | round trip ms real (measured mean) | policy "
+        "| IAE mm·s in-process | IAE mm·s real | overshoot mm in-process | overshoot mm real "
+        "| end contacts in-process | end contacts real |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple[int, str], list[RealOutcome]] = {}
     for o in outcomes:
         groups.setdefault(of_node[o.node_id], []).append(o)
-    tuning = DEFAULT_TUNINGS[0]
     for (d, pname), real in sorted(groups.items()):
         sim = [p for p in points if (p.tuning, p.d, p.policy) == (tuning, d, pname)]
         figs = [o.figures for o in real if o.figures is not None]
+        measured = [o.round_trip_ms for o in real if o.round_trip_ms is not None]
         lines.append(
-            f"| {d} | {sim[0].round_trip_ms if sim else math.nan:.0f} | `{pname}` "
+            f"| {d} | {sim[0].round_trip_ms if sim else math.nan:.0f} "
+            f"| {cell(spread(measured), 1.0, 1)} | `{pname}` "
             f"| {cell(spread([p.iae_mm_s for p in sim]), 1.0, 1)} "
             f"| {cell(spread([f.iae_mm_s for f in figs]), 1.0, 1)} "
             f"| {cell(spread([p.overshoot_mm for p in sim]), 1.0, 1)} "
@@ -558,8 +563,10 @@ def results_markdown(
         lines += [
             "## In-process against real processes",
             "",
-            f"Tuning `{DEFAULT_TUNINGS[0]}`; the real round trip adds the kernel, the "
-            "processes' scheduling and the pool's real compute to the emulated delay.",
+            f"Tuning `{sweep.tunings[0]}`; the real round trip adds the kernel, the "
+            "processes' scheduling and the pool's real compute to the emulated delay, so a "
+            "real point can sit a tick further than its d (compare the two round-trip "
+            "columns), which matters most where a curve is steep.",
             "",
             *real,
             "",
@@ -677,7 +684,7 @@ def run_delay(args: argparse.Namespace) -> int:
         if real_seeds and chosen:
             plans, of_node = real_plans(chosen, real_seeds, out, named(tunings[0]))
             outcomes, failures = run_real_batches(plans, {}, "delay")
-            real = real_rows(outcomes, of_node, points)
+            real = real_rows(outcomes, of_node, points, tunings[0])
     except Interrupted as err:
         print(f"dpccs experiment delay: {err}; no results written", file=sys.stderr)
         return EXIT_PROCESS

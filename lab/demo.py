@@ -287,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
         "  dpccs demo --profile lossy --nodes 2    5 % bursty loss\n"
         "  dpccs demo --profile outage             a 5 s blackout 20 s in\n"
         "  dpccs demo --compensator off            apply element 0 whatever the delay\n"
-        "  dpccs demo --profile-file my.toml       your own link (docs/wan.md, 'Profile files')\n"
+        "  dpccs demo --profile-file my.toml       your own link (docs/wan.md, TOML profiles)\n"
         "  dpccs demo --viewer                     watch it live in the Rerun viewer",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -333,7 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
     experiment = sub.add_parser(
         "experiment",
         help="reproduce the paper's experiments and write results.md",
-        description="Reproduce an experiment of the paper on this machine.",
+        description="Run an experiment on this machine and write DIR/results.md, every number "
+        "from that run: the paper's Section 5 (paper), the robustness matrix (robustness) or "
+        "the compensator against the round trip (delay). docs/experiments.md explains each.",
     )
     which = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     paper = which.add_parser(
@@ -407,7 +409,7 @@ def _robustness_parser(which: Any) -> None:
         "again as real processes. Each loop steps the reference by 5 cm 20 s after its "
         "window is full. Writes DIR/results.md (a verdict per cell and the figures behind "
         "it), DIR/results.json, DIR/fig-steps.png and DIR/real/. The full matrix takes "
-        "about 5-10 minutes on a quiet core plus about 3 minutes of real processes. "
+        "about 10 minutes on a 2-core machine, the real-process cells included. "
         "Exit status: 0 every cell of the first controller passed; 3 one failed; 1 a real "
         "process failed; 2 a wrong command line. docs/experiments.md explains the verdicts.",
         epilog="examples:\n"
@@ -477,8 +479,8 @@ def _delay_parser(which: Any) -> None:
         "tuning and a conservative one (lambda x10); then a few points again as real "
         "processes through dpccs-wan. Writes DIR/results.md (where each policy stays within "
         "1.2x and 1.5x of the zero-delay IAE, computed from the run), DIR/results.json, "
-        "DIR/fig-iae-vs-round-trip.png and DIR/real/. The full sweep takes about 5-10 "
-        "minutes on a quiet core plus about 1 minute of real processes. Exit status: 0 done; "
+        "DIR/fig-iae-vs-round-trip.png and DIR/real/. The full sweep takes about 10 "
+        "minutes on a 2-core machine, the real-process points included. Exit status: 0 done; "
         "1 a real process failed; 2 a wrong command line.",
         epilog="examples:\n"
         "  dpccs experiment delay --quick            d = 0, 4, 8, 12; 2 seeds; slow; no real "

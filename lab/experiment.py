@@ -738,7 +738,8 @@ def results_markdown(
     """``results.md``: set-up, delay table, controller tables, claims, figures, failures.
 
     ``revision`` is the code's commit as :func:`git_revision` saw it before the run wrote
-    anything (afterwards the run's own outputs would mark the tree as changed).
+    anything (afterwards the run's own outputs would mark the tree as changed);
+    ``profile_file`` defines the profiles beyond the built-in ones.
     """
     labels = [c.label for c in CONDITIONS]
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")

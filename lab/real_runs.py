@@ -30,7 +30,8 @@ class RealOutcome:
 
     ``figures`` is ``None`` when the recording holds no step (the message is in
     ``problem``); ``end_contact`` counts the drive's end-stop reports or a margin
-    to an end below :data:`lab.scenario.END_MARGIN_M`.
+    to an end below :data:`lab.scenario.END_MARGIN_M`; ``round_trip_ms`` is the
+    mean total delay the edge measured.
     """
 
     node_id: int
@@ -38,6 +39,7 @@ class RealOutcome:
     figures: StepFigures | None
     end_contact: bool
     switched_to_ddpc_at_s: float | None
+    round_trip_ms: float | None
     problem: str | None = None
 
 
@@ -81,8 +83,9 @@ def run_real(plan: RunPlan, noise_std_m: Mapping[int, float]) -> list[RealOutcom
                 )
             except ValueError as err:
                 problem = str(err)
+        rt = None if s.delay_ms is None else s.delay_ms["mean"]
         out.append(
-            RealOutcome(s.node_id, s.label, figures, contact, s.switched_to_ddpc_at_s, problem)
+            RealOutcome(s.node_id, s.label, figures, contact, s.switched_to_ddpc_at_s, rt, problem)
         )
     return out
 

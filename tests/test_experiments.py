@@ -334,3 +334,15 @@ def test_results_json_of_a_tiny_robustness_command(tmp_path: Path) -> None:
     assert {"revision", "load_average", "wall_s"} <= set(payload)
     text = (out / "results.md").read_text()
     assert "| `noise-0` | `slow` |" in text and "fig-steps.png" in text
+
+
+def test_real_rows_put_each_real_point_next_to_its_in_process_one() -> None:
+    from lab.closed_loop import StepFigures
+    from lab.real_runs import RealOutcome
+
+    points = [_point(4, "off", 37.0), _point(4, "off", 99.0, tuning="other")]
+    figures = StepFigures(110.0, 5000.0, 12.4, 3.0, 0.5, 60.0)
+    real = [RealOutcome(101, "off|rt-4", figures, False, 2.9, 88.5)]
+    (head, _, row) = delay_sweep.real_rows(real, {101: (4, "off")}, points, "shipped")
+    assert "round trip ms real" in head
+    assert row.startswith("| 4 | 86 | 88.5 ± 0.0 | `off` | 37.0 ± 0.0 | 110.0 ± 0.0 |"), row
