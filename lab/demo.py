@@ -33,11 +33,15 @@ import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from common import defaults
 from common.compensator import CompensatorPolicy
+from common.config import ConfigError
+from lab.delay_sweep import run_delay
 from lab.experiment import run_experiment
 from lab.harness import RunError
+from lab.robustness import run_robustness
 from lab.scenario import (
     END_MARGIN_M,
     EXIT_CHECK,
@@ -52,7 +56,7 @@ from lab.scenario import (
     read_back,
     run_plan,
 )
-from lab.wan.profiles import PROFILES
+from lab.wan.profiles import PROFILES, load_profiles
 from telemetry.analyze import write_plots
 
 #: Plants the demo runs, its length and its delay profile (``make demo``).
@@ -94,7 +98,14 @@ def demo_plan(args: argparse.Namespace) -> RunPlan:
                 and CompensatorPolicy(args.compensator) is CompensatorPolicy.ALIGNED,
             )
         )
-    return RunPlan(tuple(nodes), args.duration, args.seed, args.plant_config, args.out)
+    return RunPlan(
+        tuple(nodes),
+        args.duration,
+        args.seed,
+        args.plant_config,
+        args.out,
+        profile_file=args.profile_file,
+    )
 
 
 def _fmt(value: float | None, spec: str, scale: float = 1.0) -> str:
@@ -280,6 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
         "  dpccs demo --profile lossy --nodes 2    5 % bursty loss\n"
         "  dpccs demo --profile outage             a 5 s blackout 20 s in\n"
         "  dpccs demo --compensator off            apply element 0 whatever the delay\n"
+        "  dpccs demo --profile-file my.toml       your own link (docs/wan.md, TOML profiles)\n"
         "  dpccs demo --viewer                     watch it live in the Rerun viewer",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -293,14 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="seconds of control after the plants start (default: 60)",
     )
-    demo.add_argument(
-        "--profile",
-        default=DEFAULT_PROFILE,
-        choices=sorted(PROFILES),
-        metavar="NAME",
-        help="WAN delay/loss profile (default: %(default)s; 'dpccs-wan --list-profiles' "
-        "describes each: " + ", ".join(sorted(PROFILES)) + ")",
-    )
+    add_profile_arguments(demo)
     demo.add_argument(
         "--plant-config",
         type=Path,
@@ -332,7 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     experiment = sub.add_parser(
         "experiment",
         help="reproduce the paper's experiments and write results.md",
-        description="Reproduce an experiment of the paper on this machine.",
+        description="Run an experiment on this machine and write DIR/results.md, every number "
+        "from that run: the paper's Section 5 (paper), the robustness matrix (robustness) or "
+        "the compensator against the round trip (delay). docs/experiments.md explains each.",
     )
     which = experiment.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
     paper = which.add_parser(
@@ -374,16 +381,228 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="a short smoke run: one seed, 20 s, only paper-beijing-17h besides the delay table",
     )
+    paper.add_argument(
+        "--profile-file",
+        type=Path,
+        metavar="FILE",
+        help="TOML file of your own delay profiles (docs/wan.md): each is compared as one "
+        "more profile",
+    )
+    _robustness_parser(which)
+    _delay_parser(which)
     return parser
+
+
+def _seeds(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 50:
+        raise argparse.ArgumentTypeError(f"must be 0..50, got {text}")
+    return value
+
+
+def _robustness_parser(which: Any) -> None:
+    robustness = which.add_parser(
+        "robustness",
+        help="plants x networks x seeds for the shipped DDPC, the paper's plain DDPC and PID: "
+        "pass or fail per cell",
+        description="Run, in-process (the product's edge and pool cores on a simulated "
+        "clock), a matrix of plants (sensor noise 0 / 0.5 / 1 / 2 mm, a ball starting 15 cm "
+        "off, a slow rate-limited servo, a lighter and a heavier ball) x networks (two of the "
+        "paper's profiles, lossy, slow) x seeds, for each controller tuning, plus a "
+        "deliberately wrong cloud that only the edge's guard can survive; then a few cells "
+        "again as real processes. Each loop steps the reference by 5 cm 20 s after its "
+        "window is full. Writes DIR/results.md (a verdict per cell and the figures behind "
+        "it), DIR/results.json, DIR/fig-steps.png and DIR/real/. The full matrix takes "
+        "about 10 minutes on a 2-core machine, the real-process cells included. "
+        "Exit status: 0 every cell of the first controller passed; 3 one failed; 1 a real "
+        "process failed; 2 a wrong command line. docs/experiments.md explains the verdicts.",
+        epilog="examples:\n"
+        "  dpccs experiment robustness --quick        2 seeds, 3 plants, 2 networks, no real "
+        "processes\n"
+        "  dpccs experiment robustness                the full matrix, 5 seeds\n"
+        "  dpccs experiment robustness --controllers shipped,demo --plants noise-1mm\n"
+        "  dpccs experiment robustness --profile-file my.toml --networks my-link",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    robustness.add_argument(
+        "--out",
+        type=Path,
+        default=Path("robustness-out"),
+        metavar="DIR",
+        help="output directory (default: robustness-out/)",
+    )
+    robustness.add_argument(
+        "--seeds", type=_count, metavar="N", help="seeds per cell (default: 5; 2 with --quick)"
+    )
+    robustness.add_argument(
+        "--controllers",
+        metavar="A,B",
+        help="named tunings (lab/tunings.py: shipped, paper, pid, demo, and NAME-conservative; "
+        "default: shipped,paper,pid); the first is the one the exit status judges",
+    )
+    robustness.add_argument(
+        "--plants",
+        metavar="A,B",
+        help="plant rows (default: all; noise-0, noise-0.5mm, noise-1mm, noise-2mm, "
+        "far-start, slow-servo, light-ball, heavy-ball)",
+    )
+    robustness.add_argument(
+        "--networks",
+        metavar="A,B",
+        help="delay profiles, built in or from --profile-file (default: paper-beijing-8h, "
+        "paper-beijing-17h, lossy, slow, then every profile of --profile-file)",
+    )
+    robustness.add_argument(
+        "--profile-file", type=Path, metavar="FILE", help="TOML file of your own delay profiles"
+    )
+    robustness.add_argument(
+        "--real-seeds",
+        type=_seeds,
+        metavar="N",
+        help="seeds of the real-process cells (default: 2; 0 with --quick; 0: none)",
+    )
+    robustness.add_argument(
+        "--no-wrong-cloud", action="store_true", help="leave out the deliberately wrong cloud"
+    )
+    robustness.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke run: 2 seeds, plants noise-0, noise-1mm, far-start, networks "
+        "paper-beijing-17h and slow, no real processes",
+    )
+
+
+def _delay_parser(which: Any) -> None:
+    delay = which.add_parser(
+        "delay",
+        help="step IAE, ISE and overshoot against the round trip, per compensator policy",
+        description="Sweep the round trip, in-process (the product's edge and pool cores on "
+        "a simulated clock): constant round trips (d + 0.3) Ts for d = 0..12, half each way, "
+        "and jittered profiles, for the compensator policies off, paper, aligned, aligned + "
+        "delay-aware DDPC, and the latter with a hand-sized horizon N + d, for the shipped "
+        "tuning and a conservative one (lambda x10); then a few points again as real "
+        "processes through dpccs-wan. Writes DIR/results.md (where each policy stays within "
+        "1.2x and 1.5x of the zero-delay IAE, computed from the run), DIR/results.json, "
+        "DIR/fig-iae-vs-round-trip.png and DIR/real/. The full sweep takes about 10 "
+        "minutes on a 2-core machine, the real-process points included. Exit status: 0 done; "
+        "1 a real process failed; 2 a wrong command line.",
+        epilog="examples:\n"
+        "  dpccs experiment delay --quick            d = 0, 4, 8, 12; 2 seeds; slow; no real "
+        "processes\n"
+        "  dpccs experiment delay                    the full sweep, 5 seeds\n"
+        "  dpccs experiment delay --tunings demo --delays 0,2,4,6\n"
+        "  dpccs experiment delay --profile-file my.toml",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    delay.add_argument(
+        "--out",
+        type=Path,
+        default=Path("delay-out"),
+        metavar="DIR",
+        help="output directory (default: delay-out/)",
+    )
+    delay.add_argument(
+        "--seeds", type=_count, metavar="N", help="seeds per point (default: 5; 2 with --quick)"
+    )
+    delay.add_argument(
+        "--tunings",
+        metavar="A,B",
+        help="named tunings (lab/tunings.py; default: shipped,shipped-conservative); the "
+        "real-process points run the first",
+    )
+    delay.add_argument(
+        "--delays",
+        metavar="D,D",
+        help="round trips in ticks d, (d + 0.3) Ts each; must include 0 (default: 0..12)",
+    )
+    delay.add_argument(
+        "--profiles",
+        metavar="A,B",
+        help="jittered profiles, built in or from --profile-file (default: "
+        "paper-beijing-17h, paper-guangzhou-17h, slow, then every profile of --profile-file)",
+    )
+    delay.add_argument(
+        "--profile-file", type=Path, metavar="FILE", help="TOML file of your own delay profiles"
+    )
+    delay.add_argument(
+        "--real-seeds",
+        type=_seeds,
+        metavar="N",
+        help="seeds of the real-process points (default: 1; 0 with --quick; 0: none)",
+    )
+    delay.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke run: d = 0, 4, 8, 12, 2 seeds, profile slow, no real processes",
+    )
+
+
+def add_profile_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--profile NAME`` and ``--profile-file FILE`` of the demo."""
+    parser.add_argument(
+        "--profile",
+        metavar="NAME",
+        help=f"WAN delay/loss profile (default: {DEFAULT_PROFILE}, or the only profile of "
+        "--profile-file; 'dpccs-wan --list-profiles' describes each: "
+        + ", ".join(sorted(PROFILES))
+        + ")",
+    )
+    parser.add_argument(
+        "--profile-file",
+        type=Path,
+        metavar="FILE",
+        help="TOML file of your own delay profiles ([profile.NAME] tables, docs/wan.md); "
+        "--profile may then name one of them",
+    )
+
+
+def chosen_profile(name: str | None, path: Path | None, default: str) -> str:
+    """The profile ``--profile`` / ``--profile-file`` select, checked before anything starts.
+
+    Without ``name``: the file's only profile, else ``default``.
+
+    Raises
+    ------
+    ValueError
+        The file cannot be read or is invalid, holds several profiles and none was
+        named, or no profile has that name (one line, naming the file and the key).
+    """
+    profiles = dict(PROFILES)
+    if path is not None:
+        try:
+            defined = load_profiles(path)
+        except ConfigError as err:
+            raise ValueError(str(err)) from None
+        profiles.update(defined)
+        if name is None and len(defined) > 1:
+            raise ValueError(
+                f"{path} defines {len(defined)} profiles; choose one with --profile: "
+                + ", ".join(defined)
+            )
+        if name is None:
+            name = next(iter(defined))
+    name = default if name is None else name
+    if name not in profiles:
+        raise ValueError(f"unknown profile {name!r}; known: {', '.join(profiles)}")
+    return name
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``dpccs``; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     if args.command == "experiment":
-        return run_experiment(args)
+        # The results name the command that made them.
+        args.argv = argv[argv.index(args.experiment) + 1 :]
+        run = {"paper": run_experiment, "robustness": run_robustness, "delay": run_delay}
+        return run[args.experiment](args)
     if args.plant_config is not None and not args.plant_config.is_file():
         print(f"dpccs demo: error: no plant file {args.plant_config}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        args.profile = chosen_profile(args.profile, args.profile_file, DEFAULT_PROFILE)
+    except ValueError as err:
+        print(f"dpccs demo: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     return run_demo(args)
 

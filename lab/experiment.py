@@ -57,6 +57,7 @@ from lab.scenario import (
     END_MARGIN_M,
     EXIT_OK,
     EXIT_PROCESS,
+    EXIT_USAGE,
     HORIZON_N,
     LAMBDA,
     U_LIMIT_RAD,
@@ -67,7 +68,7 @@ from lab.scenario import (
     read_back,
     run_plan,
 )
-from lab.wan.profiles import PAPER_LOSS_RANGE, PAPER_TABLE, PROFILES
+from lab.wan.profiles import PAPER_LOSS_RANGE, PAPER_TABLE, get_profile, select_profiles
 from telemetry.analyze import Recording
 from telemetry.metrics import delay_stats
 
@@ -193,9 +194,17 @@ def write_plant(out: Path) -> Path:
 
 
 def batches(
-    out: Path, seeds: int, duration: float, profiles: Sequence[str], plant: Path
+    out: Path,
+    seeds: int,
+    duration: float,
+    profiles: Sequence[str],
+    plant: Path,
+    profile_file: Path | None = None,
 ) -> list[Batch]:
-    """Every batch of the experiment, in the order they run."""
+    """Every batch of the experiment, in the order they run.
+
+    ``profile_file`` defines profiles beyond the built-in ones (``profiles`` may name them).
+    """
     step_at = round(STEP_AT * duration, 1)
     out_batches = []
     for seed in range(1, seeds + 1):
@@ -216,7 +225,9 @@ def batches(
                     )
                 )
             name = f"s{seed}-{profile}"
-            plan = RunPlan(tuple(nodes), duration, seed, plant, out / "runs" / name)
+            plan = RunPlan(
+                tuple(nodes), duration, seed, plant, out / "runs" / name, profile_file=profile_file
+            )
             out_batches.append(Batch(name, seed, profile, plan))
         delay_nodes = tuple(
             NodePlan(
@@ -234,7 +245,7 @@ def batches(
     return out_batches
 
 
-def _signals(rec: Recording, node_id: int, ts: float) -> tuple[FloatArray, ...] | None:
+def node_signals(rec: Recording, node_id: int, ts: float) -> tuple[FloatArray, ...] | None:
     """``(t, y, r, u)`` of a node on common samples, t from its first sample."""
     got = [rec.quantity(node_id, name) for name in ("y", "r", "u")]
     if any(q is None or q.k is None or q.k.size == 0 for q in got):
@@ -309,7 +320,7 @@ def run_batch(batch: Batch, into: Collected) -> None:
     ts = rec.sample_period_s or defaults.SAMPLE_PERIOD_S
     nominal_switch = (2 * HORIZON_N + COLUMNS_J - 1) * ts
     for s in summaries:
-        signals = _signals(rec, s.node_id, ts)
+        signals = node_signals(rec, s.node_id, ts)
         switched = nominal_switch if s.label == "pid" else s.switched_to_ddpc_at_s
         if s.label == "switch-step":
             switched = None  # its reference changes at the switch: the step figures tell
@@ -667,6 +678,50 @@ def git_revision() -> str:
     return f"{head.strip()}{' with uncommitted changes' if dirty.strip() else ''}"
 
 
+@dataclass(frozen=True, slots=True)
+class Provenance:
+    """Where a results.md came from: the command, the commit, the machine's load, the time.
+
+    Made by :meth:`start` before the run writes anything (afterwards the run's own
+    outputs would mark the tree as changed).
+    """
+
+    command: str
+    revision: str
+    started_monotonic: float
+    load_at_start: float
+
+    @classmethod
+    def start(cls, command: str) -> Provenance:
+        """Note the command, this checkout's commit and the load, now."""
+        return cls(command, git_revision(), time.monotonic(), os.getloadavg()[0])
+
+    def elapsed_s(self) -> float:
+        """Wall-clock seconds since :meth:`start`."""
+        return time.monotonic() - self.started_monotonic
+
+    def markdown(self) -> str:
+        """The results' first paragraph: command, date, machine, load, commit, wall time."""
+        now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+        return (
+            f"Produced by `{self.command}` on {now} ({platform.node()}, {os.cpu_count()} "
+            f"CPUs, load average {self.load_at_start:.1f} at the start and "
+            f"{os.getloadavg()[0]:.1f} at the end; commit {self.revision}), in "
+            f"{self.elapsed_s() / 60:.1f} minutes of wall-clock time."
+        )
+
+    def as_json(self) -> dict[str, Any]:
+        """The same for results.json."""
+        return {
+            "command": self.command,
+            "revision": self.revision,
+            "host": platform.node(),
+            "cpus": os.cpu_count(),
+            "load_average": [self.load_at_start, os.getloadavg()[0]],
+            "wall_s": self.elapsed_s(),
+        }
+
+
 def results_markdown(
     collected: Collected,
     *,
@@ -678,11 +733,13 @@ def results_markdown(
     load: tuple[float, float],
     figures: Sequence[Path],
     revision: str,
+    profile_file: Path | None = None,
 ) -> str:
     """``results.md``: set-up, delay table, controller tables, claims, figures, failures.
 
     ``revision`` is the code's commit as :func:`git_revision` saw it before the run wrote
-    anything (afterwards the run's own outputs would mark the tree as changed).
+    anything (afterwards the run's own outputs would mark the tree as changed);
+    ``profile_file`` defines the profiles beyond the built-in ones.
     """
     labels = [c.label for c in CONDITIONS]
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
@@ -735,7 +792,8 @@ def results_markdown(
         "",
     ]
     for profile in profiles:
-        lines += [f"### `{profile}`", "", PROFILES[profile].description, ""]
+        description = get_profile(profile, profile_file).description
+        lines += [f"### `{profile}`", "", description, ""]
         lines += [_controller_table(collected.outcomes, profile, labels), ""]
         if profile == "outage":
             lines += [
@@ -859,13 +917,23 @@ def run_experiment(args: argparse.Namespace) -> int:
         if args.duration is not None
         else (QUICK_DURATION_S if args.quick else DEFAULT_DURATION_S)
     )
-    profiles = QUICK_PROFILES if args.quick else CONTROL_PROFILES
+    try:
+        profiles = list(
+            select_profiles(
+                None, args.profile_file, QUICK_PROFILES if args.quick else CONTROL_PROFILES
+            )
+        )
+    except ValueError as err:
+        print(f"dpccs experiment paper: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
     out: Path = args.out
     revision = git_revision()  # before any output lands in the tree
     out.mkdir(parents=True, exist_ok=True)
     command = f"dpccs experiment paper --out {out} --seeds {seeds} --duration {duration:g}"
     command += " --quick" if args.quick else ""
-    todo = batches(out, seeds, duration, profiles, write_plant(out))
+    if args.profile_file is not None:
+        command += f" --profile-file {args.profile_file}"
+    todo = batches(out, seeds, duration, profiles, write_plant(out), args.profile_file)
     print(f"{command}: {len(todo)} batches of {duration:g} s", flush=True)
     started = time.monotonic()
     load_start = os.getloadavg()[0]
@@ -887,6 +955,7 @@ def run_experiment(args: argparse.Namespace) -> int:
         load=(load_start, os.getloadavg()[0]),
         figures=figures,
         revision=revision,
+        profile_file=args.profile_file,
     )
     (out / "results.md").write_text(text, encoding="utf-8")
     rows = []
