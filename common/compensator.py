@@ -50,7 +50,7 @@ import enum
 import math
 from dataclasses import dataclass
 
-from common.protocol import Control, Mode, Source
+from common.protocol import Control, Mode, PolicyCode, Source
 
 
 class CompensatorPolicy(enum.Enum):
@@ -59,6 +59,11 @@ class CompensatorPolicy(enum.Enum):
     ALIGNED = "aligned"
     PAPER = "paper"
     OFF = "off"
+
+    @property
+    def code(self) -> PolicyCode:
+        """The policy as the HELLO carries it to the cloud."""
+        return PolicyCode[self.name]
 
 
 @dataclass(frozen=True, slots=True)

@@ -29,8 +29,12 @@ from dataclasses import dataclass
 MAGIC = b"DP"
 #: Bumped with every layout change, so that an older peer is dropped as BAD_VERSION
 #: rather than misread (2: CONTROL carries the reference; 3: a SAMPLE's mode may be
-#: GUARD; see ``docs/protocol.md``).
+#: GUARD, HELLO carries the edge's compensator policy, SAMPLE the inputs applied before
+#: u(k); see ``docs/protocol.md``).
 VERSION = 3
+#: Inputs applied before u(k) that a SAMPLE carries (u(k-1) .. u(k-APPLIED_HISTORY)): the
+#: cloud fills lost samples with them, so a gap of up to this many samples is filled exactly.
+APPLIED_HISTORY = 8
 #: No datagram is larger than this (keeps clear of IPv6's 1280-byte minimum MTU).
 MAX_DATAGRAM = 1200
 TAG_LEN = 16
@@ -84,6 +88,17 @@ class RejectReason(enum.IntEnum):
     BAD_PARAMS = 2
     DRAINING = 3
     OVERLOADED = 4
+    #: The node is configured delay-aware at the pool but its edge's compensator is not
+    #: ALIGNED: the committed rows would not be the inputs the edge applies.
+    POLICY_MISMATCH = 5
+
+
+class PolicyCode(enum.IntEnum):
+    """The edge's compensator policy as a HELLO carries it (``common.compensator``)."""
+
+    ALIGNED = 0
+    PAPER = 1
+    OFF = 2
 
 
 class DropReason(enum.Enum):
@@ -145,6 +160,9 @@ class Hello:
     internal: NetTuple  # the edge's own (pre-NAT) tuple
     sample_period_us: int
     software: str  # at most 16 bytes of UTF-8
+    #: Which element of a sequence the edge applies (the cloud refuses delay-aware DDPC
+    #: unless it is ALIGNED).
+    policy: PolicyCode = PolicyCode.ALIGNED
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,6 +196,9 @@ class Sample:
     #: -1 if none yet (then 0 <= answered_k <= k): with that sample's
     #: ``t_send_ns`` and the cloud stamps of that CONTROL it gives all four stamps.
     answered_k: int = -1
+    #: Inputs applied before this tick, newest first: ``applied[i]`` is u(k-1-i); at most
+    #: :data:`APPLIED_HISTORY`, fewer at the start (ticks before the first are not sent).
+    applied: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,9 +255,10 @@ class Drop:
 
 # --- payload layouts ------------------------------------------------------------
 
-_HELLO = struct.Struct("!I18sI16s")
+_HELLO = struct.Struct("!I18sI16sB")
 _BIND_REPLY = struct.Struct("!18sHHHId")
-_SAMPLE = struct.Struct("!QQddiiIiiBBq")
+_SAMPLE = struct.Struct(f"!QQddiiIiiBBqB{APPLIED_HISTORY}d")
+_NO_APPLIED = (0.0,) * APPLIED_HISTORY
 _CONTROL_HEAD = struct.Struct("!QQQQBBHd")
 _KEEPALIVE = struct.Struct("!Q")
 _GOODBYE = struct.Struct("!B")
@@ -272,6 +294,7 @@ _DIRECTIONS: dict[int, Direction] = {int(d): d for d in Direction}
 _MODES: dict[int, Mode] = {int(m): m for m in Mode}
 _SOURCES: dict[int, Source] = {int(s): s for s in Source}
 _REJECT_REASONS: dict[int, RejectReason] = {int(r): r for r in RejectReason}
+_POLICIES: dict[int, PolicyCode] = {int(p): p for p in PolicyCode}
 _ALLOWED_INT: dict[int, frozenset[int]] = {
     int(t): frozenset(int(d) for d in ds) for t, ds in _ALLOWED.items()
 }
@@ -331,6 +354,10 @@ def _encode_payload(msg: Message) -> bytes:
                 raise ValueError("u and y must be finite")
             if not _answered_k_ok(msg.k, msg.answered_k):
                 raise ValueError(f"answered_k={msg.answered_k} must be -1 or 0..k (k={msg.k})")
+            applied = msg.applied
+            n_applied = len(applied)
+            if n_applied > APPLIED_HISTORY or not _finite(applied):
+                raise ValueError(f"applied: at most {APPLIED_HISTORY} finite inputs, got {applied}")
             return _SAMPLE.pack(
                 msg.k,
                 msg.t_send_ns,
@@ -344,6 +371,9 @@ def _encode_payload(msg: Message) -> bytes:
                 msg.mode,
                 msg.source,
                 msg.answered_k,
+                n_applied,
+                *applied,
+                *_NO_APPLIED[n_applied:],
             )
         case Control():
             check_horizon(len(msg.values))
@@ -367,7 +397,9 @@ def _encode_payload(msg: Message) -> bytes:
                 raise ValueError("software version must be at most 16 bytes of UTF-8, no NUL")
             if msg.sample_period_us == 0:
                 raise ValueError("sample period must be positive")
-            return _HELLO.pack(msg.node_id, msg.internal.pack(), msg.sample_period_us, software)
+            return _HELLO.pack(
+                msg.node_id, msg.internal.pack(), msg.sample_period_us, software, msg.policy
+            )
         case BindReply():
             check_horizon(msg.horizon)
             if not (math.isfinite(msg.lam) and msg.lam >= 0):
@@ -395,16 +427,20 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
     """Decode a payload whose length was already checked by the caller."""
     # The two per-tick types first: the rest is rare.
     if msg_type == MsgType.SAMPLE:
-        k, t_send, u, y, delay, tau, losses, jitter, rtt, mode, source, answered = _SAMPLE.unpack(
-            payload
-        )
+        fields = _SAMPLE.unpack(payload)
+        k, t_send, u, y, delay, tau, losses, jitter, rtt, mode, source, answered, n = fields[:13]
         mode_m = _MODES.get(mode)
         source_m = _SOURCES.get(source)
         if mode_m is None or source_m is None or not (math.isfinite(u) and math.isfinite(y)):
             raise _BadPayload(DropReason.OUT_OF_RANGE)
-        if not _answered_k_ok(k, answered):
+        if not _answered_k_ok(k, answered) or n > APPLIED_HISTORY:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
-        return Sample(k, t_send, u, y, delay, tau, losses, jitter, rtt, mode_m, source_m, answered)
+        applied = fields[13 : 13 + n]
+        if not _finite(applied):
+            raise _BadPayload(DropReason.OUT_OF_RANGE)
+        return Sample(
+            k, t_send, u, y, delay, tau, losses, jitter, rtt, mode_m, source_m, answered, applied
+        )
     if msg_type == MsgType.CONTROL:
         k, t_send, t_recv, t_out, mode, late, horizon, ref = _CONTROL_HEAD.unpack_from(payload)
         mode_m = _MODES.get(mode)
@@ -417,8 +453,9 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         return Control(k, t_send, t_recv, t_out, mode_m, bool(late), ref, values)
     if msg_type == MsgType.HELLO:
-        node_id, internal, period, software = _HELLO.unpack(payload)
-        if period == 0:
+        node_id, internal, period, software, policy = _HELLO.unpack(payload)
+        policy_m = _POLICIES.get(policy)
+        if period == 0 or policy_m is None:
             raise _BadPayload(DropReason.OUT_OF_RANGE)
         raw_name = software.rstrip(b"\x00")
         if b"\x00" in raw_name:
@@ -427,7 +464,7 @@ def _decode_payload(msg_type: int, payload: bytes) -> Message:
             name = raw_name.decode()
         except UnicodeDecodeError:
             raise _BadPayload(DropReason.OUT_OF_RANGE) from None
-        return Hello(node_id, NetTuple.unpack(internal), period, name)
+        return Hello(node_id, NetTuple.unpack(internal), period, name, policy_m)
     if msg_type == MsgType.BIND_REPLY:
         mapped, lifetime, horizon, columns, period, lam = _BIND_REPLY.unpack(payload)
         if not (math.isfinite(lam) and lam >= 0 and 1 <= horizon <= MAX_HORIZON and period > 0):

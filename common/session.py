@@ -23,6 +23,7 @@ from common.protocol import (
     Hello,
     Keepalive,
     NetTuple,
+    PolicyCode,
     Reject,
     RejectReason,
     Sample,
@@ -108,6 +109,9 @@ class EdgeSession:
         process.
     software
         Our version string, at most 16 bytes of UTF-8.
+    policy
+        Our compensator policy, sent in the HELLO (the cloud refuses delay-aware DDPC
+        for an edge that is not ALIGNED: ``REJECT(POLICY_MISMATCH)``).
     hello_interval_s, retry_s, retry_max_s
         The timers above.
     replay_window
@@ -157,6 +161,7 @@ class EdgeSession:
         sample_period_us: int,
         counter_epoch: int,
         software: str = "",
+        policy: PolicyCode = PolicyCode.ALIGNED,
         hello_interval_s: float = HELLO_INTERVAL_S,
         retry_s: float = HELLO_RETRY_S,
         retry_max_s: float = HELLO_RETRY_MAX_S,
@@ -170,7 +175,7 @@ class EdgeSession:
             )
         if echo_window < 1:
             raise ValueError(f"echo window must be >= 1, got {echo_window}")
-        self._hello_msg = Hello(node_id, internal, sample_period_us, software)
+        self._hello_msg = Hello(node_id, internal, sample_period_us, software, policy)
         self._key_id = key_id
         self._key = TagKey(key)
         # Seal once now so that a bad identity or tuple fails here, not at the first timer.

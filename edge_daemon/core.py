@@ -32,12 +32,13 @@ edge's monotonic clock.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 from common.compensator import Choice, Compensator, OfferStatus
 from common.guard import GuardVerdict, SafetyGuard
 from common.pid import Pid
-from common.protocol import DropReason, Mode, NetTuple, Sample, Source
+from common.protocol import APPLIED_HISTORY, DropReason, Mode, NetTuple, Sample, Source
 from common.session import Bound, CloudGoodbye, ControlReceived, Dropped, EdgeSession, Rejected
 
 _NS = 1_000_000_000
@@ -131,6 +132,10 @@ class EdgeCore:
         self._u_prev: float | None = None
         self._delay_ns: int | None = None
         self._answered_k = -1
+        # u(k-1), u(k-2), ... of consecutive ticks, newest first: every SAMPLE carries them
+        # so the cloud fills lost samples with what the plant got.
+        self._applied: deque[float] = deque(maxlen=APPLIED_HISTORY)
+        self._last_k: int | None = None
         self.counters = EdgeCounters()
 
     @property
@@ -226,6 +231,11 @@ class EdgeCore:
         switch = ModeSwitch(k, self._mode, mode) if mode is not self._mode else None
         self._mode = mode
         self._u_prev = u
+        if self._last_k is None or k != self._last_k + 1:
+            self._applied.clear()  # a skipped tick: the inputs before it are not u(k-1-i)
+        applied = tuple(self._applied)
+        self._applied.appendleft(u)
+        self._last_k = k
 
         datagrams: list[bytes] = []
         if self.session.bound:
@@ -242,6 +252,7 @@ class EdgeCore:
                 mode=mode,
                 source=source,
                 answered_k=self._answered_k,
+                applied=applied,
             )
             datagrams.append(self.session.sample(sample, now_ns / _NS))
             self.counters.samples_sent += 1

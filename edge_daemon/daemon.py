@@ -52,7 +52,7 @@ from common.config import EdgeConfig
 from common.guard import SafetyGuard
 from common.notify import Notifier
 from common.pid import Pid
-from common.protocol import Mode, NetTuple, Source
+from common.protocol import Mode, NetTuple, RejectReason, Source
 from common.replay import EPOCH_MAX
 from common.session import Bound, EdgeSession, Rejected
 from edge_daemon.core import EdgeCore, TickResult
@@ -166,6 +166,7 @@ def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: i
         sample_period_us=config.sample_period_ns // 1000,
         counter_epoch=epoch,
         software=SOFTWARE,
+        policy=config.compensator.policy.code,
         hello_interval_s=config.session.hello_interval_s,
         retry_s=config.session.hello_retry_s,
         retry_max_s=config.session.hello_retry_max_s,
@@ -532,7 +533,16 @@ class EdgeDaemon:
                         _log.info("bound: the cloud sees us at %s%s", event.mapped, nat)
                 elif isinstance(event, Rejected):
                     self._mapped = None
-                    _log.warning("cloud rejected us: %s", event.reason.name)
+                    if event.reason is RejectReason.POLICY_MISMATCH:
+                        # Not a network matter: only a configuration change ends it.
+                        _log.error(
+                            "cloud rejected us: POLICY_MISMATCH: the pool runs this node "
+                            "delay-aware, which needs [compensator] policy = \"aligned\" here "
+                            "(ours: %s); the local PID keeps the plant, HELLO retries go on",
+                            core.compensator.policy.value,
+                        )
+                    else:
+                        _log.warning("cloud rejected us: %s", event.reason.name)
 
     def _on_udp_error(self, exc: OSError) -> None:
         if not self._udp_error_logged:

@@ -43,7 +43,7 @@ from common.compensator import ActuatorLimits, Compensator
 from common.config import CloudConfig, ConfigError, NodeConfig, load_cloud_config
 from common.guard import GuardParams, SafetyGuard
 from common.pid import Pid, PidParams
-from common.protocol import Mode, NetTuple, Source
+from common.protocol import Mode, NetTuple, PolicyCode, Source
 from common.session import Bound, EdgeSession
 from edge_daemon.core import EdgeCore
 from edge_daemon.ticker import TickSchedule
@@ -260,6 +260,7 @@ class FakeNode:
             sample_period_us=spec.sample_period_ns // 1000,
             counter_epoch=_counter_epoch(),
             software="dpccs-fake-edge",
+            policy=PolicyCode.ALIGNED,  # the Compensator below keeps its default, ALIGNED
         )
         self.core = EdgeCore(
             session=session,

@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from common.protocol import (
+    APPLIED_HISTORY,
     HEADER_LEN,
     MAX_DATAGRAM,
     MAX_HORIZON,
@@ -43,6 +44,7 @@ from common.protocol import (
     MsgType,
     NetTuple,
     Packet,
+    PolicyCode,
     Reject,
     RejectReason,
     Sample,
@@ -67,9 +69,9 @@ KEY_ID = 7
 HEADER = struct.Struct("!2sBBBBIQH")
 VERSION = 3
 PAYLOAD_LEN: dict[type, int] = {
-    Hello: 42,
+    Hello: 43,
     BindReply: 36,
-    Sample: 62,
+    Sample: 127,
     Keepalive: 8,
     Goodbye: 1,
     Reject: 2,
@@ -127,6 +129,7 @@ hellos = st.builds(
     internal=net_tuples,
     sample_period_us=st.integers(1, 0xFFFF_FFFF),
     software=software,
+    policy=st.sampled_from(PolicyCode),
 )
 bind_replies = st.builds(
     BindReply,
@@ -160,6 +163,7 @@ samples = u64.flatmap(
         mode=st.sampled_from(Mode),
         source=st.sampled_from(Source),
         answered_k=answered_ks(k),
+        applied=st.lists(finite, max_size=8).map(tuple),
     )
 )
 
@@ -200,7 +204,7 @@ def sealed(draw: st.DrawFn) -> tuple[bytes, Packet, bytes]:
 def example_messages() -> list[tuple[Message, Direction]]:
     """One fixed message of every type (in an allowed direction), Control at both extremes."""
     return [
-        (Hello(42, NetTuple("192.168.1.20", 40000), 20_000, "dpccs 0.1.0"), UP),
+        (Hello(42, NetTuple("192.168.1.20", 40000), 20_000, "dpccs 0.1.0", PolicyCode.PAPER), UP),
         (BindReply(NetTuple("2001:db8::7", 61000), 130, 10, 100, 20_000, 0.1), DOWN),
         (
             Sample(
@@ -216,6 +220,7 @@ def example_messages() -> list[tuple[Message, Direction]]:
                 Mode.DDPC,
                 Source.FRESH,
                 999,
+                (0.25, 0.125),
             ),
             UP,
         ),
@@ -278,22 +283,35 @@ def test_ipv4_travels_as_ipv4_mapped_ipv6() -> None:
 
 
 def test_wire_layout_is_the_documented_one() -> None:
-    """The bytes of one Sample, built field by field from the doc's table."""
-    msg = Sample(1, 2, 0.5, -1.5, -1, 3, 4, -5, 6, Mode.FALLBACK, Source.EXHAUSTED, 1)
-    payload = struct.pack("!QQddiiIiiBBq", 1, 2, 0.5, -1.5, -1, 3, 4, -5, 6, 2, 2, 1)
+    """The bytes of one Sample and one Hello, built field by field from the doc's tables."""
+    msg = Sample(1, 2, 0.5, -1.5, -1, 3, 4, -5, 6, Mode.FALLBACK, Source.EXHAUSTED, 1, (0.5, -2.0))
+    payload = struct.pack(
+        "!QQddiiIiiBBqB8d", 1, 2, 0.5, -1.5, -1, 3, 4, -5, 6, 2, 2, 1, 2, 0.5, -2.0, *[0.0] * 6
+    )
     assert len(payload) == PAYLOAD_LEN[Sample]
     assert seal(msg, key_id=KEY_ID, counter=9, key=TAG_KEY, direction=UP) == sign(
         3, 0, payload, counter=9
     )
+    hello = Hello(3, NetTuple("10.0.0.1", 5000), 20_000, "v", PolicyCode.OFF)
+    payload = struct.pack("!I18sI16sB", 3, NetTuple("10.0.0.1", 5000).pack(), 20_000, b"v", 2)
+    assert len(payload) == PAYLOAD_LEN[Hello]
+    assert seal(hello, key_id=KEY_ID, counter=9, key=TAG_KEY, direction=UP) == sign(
+        1, 0, payload, counter=9
+    )
 
 
-def test_sample_answered_k_defaults_to_none_yet_and_is_last() -> None:
-    """Added last with a default, so positional constructions of the 11 older fields stay valid."""
+def test_sample_answered_k_and_applied_default_to_none_yet() -> None:
+    """Added last with defaults, so positional constructions of the 11 older fields stay valid."""
     msg = Sample(1, 2, 0.0, 0.0, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE)
-    assert msg.answered_k == -1
-    assert Sample.__match_args__[-1] == "answered_k"
+    assert (msg.answered_k, msg.applied) == (-1, ())
+    assert Sample.__match_args__[-2:] == ("answered_k", "applied")
     payload = seal(msg, key_id=KEY_ID, counter=1, key=TAG_KEY, direction=UP)[HEADER_LEN:-TAG_LEN]
-    assert payload[-8:] == b"\xff" * 8  # -1 as a big-endian i64, at payload offset 54
+    assert payload[54:62] == b"\xff" * 8  # -1 as a big-endian i64, at payload offset 54
+    assert payload[62:] == bytes(1 + 8 * APPLIED_HISTORY)  # no inputs applied, padding zero
+
+
+def test_hello_policy_defaults_to_aligned() -> None:
+    assert Hello(1, NetTuple("10.0.0.1", 1), 20_000, "v").policy is PolicyCode.ALIGNED
 
 
 @pytest.mark.parametrize("msg_type", list(ALLOWED))
@@ -478,7 +496,9 @@ def test_header_checks(offset: int, value: int, reason: DropReason) -> None:
     [
         (MsgType.HELLO, 41),
         (MsgType.SAMPLE, 54),  # the layout before answered_k
-        (MsgType.SAMPLE, 63),
+        (MsgType.SAMPLE, 62),  # the layout before applied
+        (MsgType.SAMPLE, 128),
+        (MsgType.HELLO, 42),  # the layout before policy
         (MsgType.KEEPALIVE, 0),
         (MsgType.CONTROL, CONTROL_HEAD_LEN),  # N = 0
         (MsgType.CONTROL, CONTROL_HEAD_LEN + 7),  # not whole float64s
@@ -517,16 +537,22 @@ def sample_payload(
     *,
     k: int = 1,
     answered: int = -1,
+    applied: tuple[float, ...] = (),
+    n_applied: int | None = None,
 ) -> bytes:
-    return struct.pack("!QQddiiIiiBBq", k, 2, u, y, -1, -1, 0, 0, -1, mode, source, answered)
+    n = len(applied) if n_applied is None else n_applied
+    padded = (*applied, *[0.0] * (APPLIED_HISTORY - len(applied)))
+    return struct.pack(
+        "!QQddiiIiiBBqB8d", k, 2, u, y, -1, -1, 0, 0, -1, mode, source, answered, n, *padded
+    )
 
 
 def bind_payload(horizon: int = 10, period: int = 20_000, lam: float = 0.1) -> bytes:
     return struct.pack("!18sHHHId", PEER, 130, horizon, 100, period, lam)
 
 
-def hello_payload(period: int = 20_000, name: bytes = b"x") -> bytes:
-    return struct.pack("!I18sI16s", 1, PEER, period, name)
+def hello_payload(period: int = 20_000, name: bytes = b"x", policy: int = 0) -> bytes:
+    return struct.pack("!I18sI16sB", 1, PEER, period, name, policy)
 
 
 OOR, BAD_LENGTH = DropReason.OUT_OF_RANGE, DropReason.BAD_LENGTH
@@ -548,6 +574,10 @@ CRAFTED: dict[str, tuple[MsgType, bytes, DropReason]] = {
     "sample-answered-k-i64-min": (MsgType.SAMPLE, sample_payload(answered=-(2**63)), OOR),
     "sample-answered-k-above-k": (MsgType.SAMPLE, sample_payload(k=5, answered=6), OOR),
     "sample-answered-k-i64-max": (MsgType.SAMPLE, sample_payload(k=0, answered=I64_MAX), OOR),
+    "sample-applied-count-9": (MsgType.SAMPLE, sample_payload(n_applied=9), OOR),
+    "sample-applied-count-255": (MsgType.SAMPLE, sample_payload(n_applied=255), OOR),
+    "sample-applied-nan": (MsgType.SAMPLE, sample_payload(applied=(0.1, NAN)), OOR),
+    "sample-applied-inf": (MsgType.SAMPLE, sample_payload(applied=(INF,)), OOR),
     "bind-horizon-0": (MsgType.BIND_REPLY, bind_payload(horizon=0), OOR),
     "bind-horizon-above-max": (MsgType.BIND_REPLY, bind_payload(horizon=MAX_HORIZON + 1), OOR),
     "bind-period-0": (MsgType.BIND_REPLY, bind_payload(period=0), OOR),
@@ -556,7 +586,10 @@ CRAFTED: dict[str, tuple[MsgType, bytes, DropReason]] = {
     "hello-period-0": (MsgType.HELLO, hello_payload(period=0), OOR),
     "hello-name-not-utf8": (MsgType.HELLO, hello_payload(name=b"\xff\xfe"), OOR),
     "hello-name-inner-nul": (MsgType.HELLO, hello_payload(name=b"a\x00b"), OOR),
+    "hello-policy-3": (MsgType.HELLO, hello_payload(policy=3), OOR),
+    "hello-policy-255": (MsgType.HELLO, hello_payload(policy=255), OOR),
     "reject-reason-0": (MsgType.REJECT, struct.pack("!H", 0), OOR),
+    "reject-reason-6": (MsgType.REJECT, struct.pack("!H", 6), OOR),
     "reject-reason-999": (MsgType.REJECT, struct.pack("!H", 999), OOR),
 }
 
@@ -578,6 +611,10 @@ def test_hand_signed_valid_payloads_are_accepted() -> None:
         (MsgType.SAMPLE, UP, sample_payload(k=0, answered=0)),
         (MsgType.SAMPLE, UP, sample_payload(k=5, answered=5)),
         (MsgType.SAMPLE, UP, sample_payload(k=2**64 - 1, answered=I64_MAX)),
+        (MsgType.SAMPLE, UP, sample_payload(applied=(0.5,) * APPLIED_HISTORY)),
+        (MsgType.SAMPLE, UP, sample_payload(applied=(0.5,), n_applied=0)),  # padding ignored
+        (MsgType.HELLO, UP, hello_payload(policy=2)),
+        (MsgType.REJECT, DOWN, struct.pack("!H", 5)),
         (MsgType.BIND_REPLY, DOWN, bind_payload()),
         (MsgType.HELLO, UP, hello_payload()),
     ]:
@@ -631,6 +668,12 @@ CTRL = Control(1, 2, 3, 4, Mode.DDPC, False, 0.2, (1.0,))
             UP,
             "out of range",
         ),
+        (
+            Sample(1, 2, 0.0, 0.0, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE, -1, (0.0,) * 9),
+            UP,
+            "applied",
+        ),
+        (Sample(1, 2, 0.0, 0.0, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE, -1, (NAN,)), UP, "applied"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, MAX_HORIZON + 1, 100, 20_000, 0.1), DOWN, "140"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, 10, 100, 20_000, NAN), DOWN, "lambda"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, 10, 100, 20_000, -0.5), DOWN, "lambda"),
@@ -852,6 +895,8 @@ _FIELDS: dict[int, tuple[tuple[str, str], ...]] = {
         ("mode", "B"),
         ("source", "B"),
         ("answered_k", "q"),
+        ("applied_n", "B"),
+        *((f"applied[{i}]", "d") for i in range(APPLIED_HISTORY)),
     ),
     MsgType.CONTROL: (
         ("k", "Q"),
