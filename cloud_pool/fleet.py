@@ -61,6 +61,7 @@ from cloud_pool.ipc import (
     NodeParams,
     SampleRecord,
 )
+from cloud_pool.round_trip import COMMITTED_QUANTILE, COMMITTED_WINDOW, TickQuantile
 from cloud_pool.switching import GapAction, SwitchParams, SwitchPolicy, prbs, prbs_rows, take_over
 from common.pid import Pid, PidParams
 from common.protocol import Mode
@@ -109,6 +110,7 @@ class _Node:
         "policy",
         "recent",
         "reference",
+        "round_trips",
         "sent",
         "sent_k",
         "slot",
@@ -135,6 +137,10 @@ class _Node:
             )
         )
         self.recent: deque[tuple[float, float]] = deque(maxlen=params.horizon)
+        #: Delay-aware: the recent round trips in whole periods (the committed count's source).
+        self.round_trips = (
+            TickQuantile(COMMITTED_WINDOW, params.horizon - 1) if params.delay_aware else None
+        )
         self.restart()
 
     def restart(self) -> None:
@@ -163,6 +169,26 @@ class _Node:
         if index < 0:
             return None
         return self.sent[min(index, len(self.sent) - 1)]
+
+    def gap_inputs(self, rec: SampleRecord, first: int) -> list[float | None]:
+        """The inputs of the lost ticks ``first .. rec.k - 1``, best known first.
+
+        What the edge says it applied (``rec.applied``, the last few ticks) is the input;
+        before that, what the last sequence sent planned for the tick (the edge walks along
+        it through losses) while the tick is within it; else None (the edge's own fallback
+        ran then, past the sequence's end).
+        """
+        out: list[float | None] = []
+        sent, applied = self.sent, rec.applied
+        for tick in range(first, rec.k):
+            back = rec.k - 1 - tick
+            if back < len(applied):
+                out.append(applied[back])
+            elif sent is not None and 0 <= tick - self.sent_k - 1 < len(sent):
+                out.append(sent[tick - self.sent_k - 1])
+            else:
+                out.append(None)
+        return out
 
 
 def group_key(params: NodeParams) -> GroupKey:
@@ -289,7 +315,6 @@ class Fleet:
             ),
         )
         if mode is Mode.PID:
-            node.recent.clear()
             if events:
                 # Out of DDPC: the PID takes over from the input applied last (it was not
                 # tracked sample by sample while DDPC ran: that would cost every node every step).
@@ -336,8 +361,7 @@ class Fleet:
             rows, newest, used = self._admit(node, recs, events)
             if newest is None:
                 continue
-            if node.policy.kept is not None:
-                node.recent.extend(rows)
+            node.recent.extend(rows)
             if rows:
                 entry = pushes.setdefault(id(node.block), (node.block, []))
                 entry[1].append((node.slot, rows))
@@ -365,13 +389,16 @@ class Fleet:
             if not (math.isfinite(rec.u) and math.isfinite(rec.y)):
                 events.append(Event(node.node_id, rec.k, EventKind.REJECTED, node.policy.mode, 0.0))
                 continue
+            if node.round_trips is not None and rec.delay_ns >= 0:
+                node.round_trips.add(rec.delay_ns // node.params.sample_period_ns)
             if node.last_k is not None and rec.k > node.last_k + 1:
                 missing = rec.k - node.last_k - 1
                 action = node.policy.gap(missing, can_fill=node.sent is not None)
                 if action is GapAction.FILL:
-                    for i in range(1, missing + 1):
-                        tick = node.last_k + i
-                        u = node.sent_value(tick)
+                    inputs = node.gap_inputs(rec, node.last_k + 1)
+                    for i, u in enumerate(inputs, 1):
+                        if u is None:
+                            u = node.sent_value(node.last_k + i)
                         w = i / (missing + 1)
                         rows.append((node.last_u if u is None else u,
                                      (1 - w) * node.last_y + w * rec.y))  # fmt: skip
@@ -380,20 +407,52 @@ class Fleet:
                     # Too long to describe one trajectory: collect a fresh window (the PID
                     # takes over from the input just applied, bumplessly), keeping the last
                     # predictor to resume DDPC on once N new samples exist.
-                    rows.clear()
                     kept = node.policy.kept
                     if action is GapAction.SNAPSHOT:
                         kept = self._predictor(node)
+                    past = self._bridged_past(node, rows, rec) if kept is not None else None
+                    rows.clear()
                     y_before = node.last_y
                     self._reset(node)
                     take_over(node.pid, node.reference, y_before, (rec.u, rec.y),
                               missing + 1, node.dt)  # fmt: skip
                     events.append(node.policy.restarted(rec.k, missing, kept))
+                    if past is not None:
+                        # Resume on the kept predictor at once: w_p from the gap's inputs.
+                        node.recent.extend(past)
             rows.append((rec.u, rec.y))
             node.last_k, node.last_u, node.last_y = rec.k, rec.u, rec.y
             newest = rec
             used += 1
         return rows, newest, used
+
+    @staticmethod
+    def _bridged_past(
+        node: _Node, rows: list[tuple[float, float]], rec: SampleRecord
+    ) -> list[tuple[float, float]] | None:
+        """The ``N - 1`` samples before ``rec`` across a long gap, for a past vector ``w_p``.
+
+        Built only when every input in them is known (:meth:`_Node.gap_inputs`): the edge
+        applied them or walked along the last sequence. The outputs in the gap are
+        interpolated between the samples around it; they leave ``w_p`` within ``N`` samples.
+        None when an input is unknown (the edge's own fallback ran): then the PID bridges
+        until ``N`` new samples exist.
+        """
+        last_k = node.last_k
+        assert last_k is not None
+        n = node.params.horizon - 1
+        first = max(last_k + 1, rec.k - n)
+        bridge: list[tuple[float, float]] = []
+        slope = (rec.y - node.last_y) / (rec.k - last_k)
+        for tick, u in enumerate(node.gap_inputs(rec, first), first):
+            if u is None:
+                return None
+            bridge.append((u, node.last_y + slope * (tick - last_k)))
+        need = n - len(bridge)
+        before = [*node.recent, *rows][-need:] if need > 0 else []
+        if len(before) < need:
+            return None  # too few samples before the gap
+        return before + bridge
 
     @staticmethod
     def _push(block: _Block, entries: list[tuple[int, list[tuple[float, float]]]]) -> None:
@@ -433,7 +492,6 @@ class Fleet:
                     answers.append(self._resume_answer(node, rec, item[2], events))
                     continue
                 policy.refilled()  # a full fresh window: DDPC goes on, live
-                node.recent.clear()
             if policy.check_due(rec.k, window_full=full):
                 report = node.block.ddpc.excitation(
                     node.slot, min_innovation=policy.params.min_innovation
@@ -518,10 +576,16 @@ class Fleet:
         return Answer(node.node_id, rec, mode, values, skipped, node.count)
 
     def _committed(self, node: _Node, rec: SampleRecord) -> list[float]:
-        """Delay-aware DDPC: inputs the edge applies at k+1 .. k+d before this answer lands."""
-        if not node.params.delay_aware or rec.delay_ns < 0 or node.sent is None:
+        """Delay-aware DDPC: inputs the edge applies at k+1 .. k+d before this answer lands.
+
+        ``d``: a high quantile of the node's recent round trips in whole periods
+        (:mod:`cloud_pool.round_trip`), not the last one: under jitter the last one is often
+        short, and the edge then applies inputs that were planned as free.
+        """
+        trips = node.round_trips
+        if trips is None or not len(trips) or node.sent is None:
             return []
-        d = min(rec.delay_ns // node.params.sample_period_ns, node.params.horizon - 1)
+        d = trips.quantile(COMMITTED_QUANTILE)
         out: list[float] = []
         for t in range(rec.k + 1, rec.k + 1 + d):
             index = t - node.sent_k - 1

@@ -478,7 +478,7 @@ class FrontCore:
             st.unrouted += 1  # the history has it; the restarted worker gets it from there
             return
         delay_ns = s.delay_us * 1000 if s.delay_us >= 0 else -1
-        record = SampleRecord(ev.node_id, s.k, s.t_send_ns, s.u, s.y, delay_ns, now_ns)
+        record = SampleRecord(ev.node_id, s.k, s.t_send_ns, s.u, s.y, delay_ns, now_ns, s.applied)
         if not self.outboxes[worker].sample(ev.node_id, pack_sample(record)):
             st.dropped += 1
         self._dirty.add(worker)

@@ -23,7 +23,8 @@ Each record starts with its type byte; its layout is fixed by the type.
 type  record             fields after the type byte
 ====  =================  =====================================================================
 1     SAMPLE             node u32, k u64, t_edge_send_ns u64, u f64, y f64, delay_ns i64 (-1:
-                         none), t_recv_ns u64
+                         none), t_recv_ns u64, n u8 (0..8), then ``n`` f64: the inputs the
+                         edge applied before u, newest first (the SAMPLE's ``applied``)
 2     CONFIGURE          node u32, :class:`NodeParams` (fixed 116 bytes), mode u8 (0 PID, 1
                          DDPC: the mode to resume in when the history fills the window), count
                          u32, then ``count`` times k u64, u f64, y f64 (oldest first)
@@ -50,10 +51,11 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from common.config import NodeConfig
-from common.protocol import MAX_HORIZON, Mode
+from common.protocol import APPLIED_HISTORY, MAX_HORIZON, Mode
 
 _U32 = struct.Struct("!I")
-_SAMPLE = struct.Struct("!BIQQddqQ")
+_SAMPLE = struct.Struct("!BIQQddqQB")
+_APPLIED = [struct.Struct(f"!{n}d") for n in range(APPLIED_HISTORY + 1)]
 _CONFIGURE_HEAD = struct.Struct("!BI")
 _PARAMS = struct.Struct("!QHIddBdddddddddBIIIdd")
 _CONFIGURE_TAIL = struct.Struct("!BI")
@@ -239,6 +241,7 @@ class SampleRecord(NamedTuple):
     y: float
     delay_ns: int  # the edge's last measured total delay, -1 if none yet
     t_recv_ns: int  # front clock at receipt (the cloud's t1)
+    applied: tuple[float, ...] = ()  # u(k-1), u(k-2), ... as the edge applied them
 
 
 class HistoryRow(NamedTuple):
@@ -313,7 +316,9 @@ def _mode(value: int) -> Mode:
 
 def pack_sample(rec: SampleRecord) -> bytes:
     """The SAMPLE record (the hot path: one pack, no validation beyond struct's)."""
-    return _SAMPLE.pack(RecordType.SAMPLE, *rec)
+    *head, applied = rec
+    n = len(applied)
+    return _SAMPLE.pack(RecordType.SAMPLE, *head, n) + _APPLIED[n].pack(*applied)
 
 
 def pack_command(cmd: Command) -> bytes:
@@ -394,9 +399,13 @@ def decode_to_worker(raw: bytes) -> tuple[int, list[ToWorker]]:
     while pos < end:
         kind = raw[pos]
         if kind == RecordType.SAMPLE:
-            _, *fields = _unpack(_SAMPLE, raw, pos)
-            out.append(SampleRecord._make(fields))
+            _, *fields, n = _unpack(_SAMPLE, raw, pos)
             pos += _SAMPLE.size
+            if n > APPLIED_HISTORY:
+                raise IpcError(f"SAMPLE carries {n} applied inputs, at most {APPLIED_HISTORY}")
+            applied = _unpack(_APPLIED[n], raw, pos)
+            pos += _APPLIED[n].size
+            out.append(SampleRecord(*fields, applied))
         elif kind == RecordType.CONFIGURE:
             _, node = _unpack(_CONFIGURE_HEAD, raw, pos)
             pos += _CONFIGURE_HEAD.size

@@ -537,7 +537,7 @@ class EdgeDaemon:
                         # Not a network matter: only a configuration change ends it.
                         _log.error(
                             "cloud rejected us: POLICY_MISMATCH: the pool runs this node "
-                            "delay-aware, which needs [compensator] policy = \"aligned\" here "
+                            'delay-aware, which needs [compensator] policy = "aligned" here '
                             "(ours: %s); the local PID keeps the plant, HELLO retries go on",
                             core.compensator.policy.value,
                         )

@@ -322,3 +322,16 @@ def test_a_long_gap_in_a_step_barely_moves_the_ball_off_its_path() -> None:
         return np.array([a.sample.y for a in loop.answers[1][-60:]])
 
     assert np.max(np.abs(path(gap=True) - path(gap=False))) < 0.012
+
+
+def test_a_short_gap_is_filled_with_the_inputs_the_edge_applied() -> None:
+    # The edge's own figures win over the plan: its guard or fallback may have overridden
+    # the sequence. Ticks older than what the sample carries take the planned input.
+    loop = _to_ddpc([1])
+    sent = loop.answers[1][-1]
+    loop.run(3, ids=[])  # three samples lost on the way up
+    rec = loop.sample(1)._replace(applied=(0.03, 0.02))  # u(k-1), u(k-2): not what was sent
+    loop.fleet.step([rec])
+    node = loop.fleet._nodes[1]
+    lost = [u for u, _ in list(node.recent)[-4:-1]]  # oldest first: ticks k-3, k-2, k-1
+    assert lost == [sent.values[0], 0.02, 0.03]

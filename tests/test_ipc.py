@@ -32,7 +32,7 @@ from cloud_pool.ipc import (
     pack_result,
     pack_sample,
 )
-from common.protocol import MAX_HORIZON, Mode
+from common.protocol import APPLIED_HISTORY, MAX_HORIZON, Mode
 
 u64 = st.integers(0, 2**64 - 1)
 u32 = st.integers(0, 2**32 - 1)
@@ -42,7 +42,17 @@ modes = st.sampled_from([Mode.PID, Mode.DDPC])
 # Every float distinct, so a round trip that swapped two fields would show.
 PARAMS = dataclasses.replace(NODE_PARAMS, ddpc_dither=0.005)
 
-samples = st.builds(SampleRecord, u32, u64, u64, finite, finite, st.integers(-1, 2**63 - 1), u64)
+samples = st.builds(
+    SampleRecord,
+    u32,
+    u64,
+    u64,
+    finite,
+    finite,
+    st.integers(-1, 2**63 - 1),
+    u64,
+    st.lists(finite, max_size=APPLIED_HISTORY).map(tuple),
+)
 history = st.lists(st.builds(HistoryRow, u64, finite, finite), max_size=30).map(tuple)
 commands = st.one_of(
     st.builds(Configure, u32, st.just(PARAMS), modes, history),
@@ -168,9 +178,9 @@ def test_outbox_byte_credit() -> None:
     for node in range(3):
         _one(box, node)
     a = box.take()
-    assert a is not None and len(a) == 4 + 3 * 53
+    assert a is not None and len(a) == 4 + 3 * 54  # a SAMPLE without applied inputs: 54 bytes
     _one(box, 7)
-    assert box.take() is None  # 163 bytes in flight >= 100
+    assert box.take() is None  # 166 bytes in flight >= 100
     box.ack(_seq(a))
     assert box.take() is not None
 
@@ -186,10 +196,10 @@ def test_outbox_ack_releases_everything_up_to_seq() -> None:
     assert not box.has_credit()
     box.ack(seqs[1])
     assert box.has_credit()
-    assert box.inflight_bytes == 4 + 53
+    assert box.inflight_bytes == 4 + 54
     box.ack(seqs[1])  # duplicate: harmless
     box.ack(12345)  # never sent: ignored
-    assert box.inflight_bytes == 4 + 53
+    assert box.inflight_bytes == 4 + 54
 
 
 def test_outbox_bounds_samples_per_node() -> None:
@@ -229,3 +239,15 @@ def test_outbox_reset_forgets_everything() -> None:
     assert box.reset() == 1
     assert box.pending_commands == 0 and box.pending_samples == 0 and box.inflight_bytes == 0
     assert box.take() is None
+
+
+def test_sample_record_carries_the_applied_inputs() -> None:
+    """Each applied input costs 8 bytes; a count above the protocol's is a broken batch."""
+    rec = SampleRecord(3, 9, 1, 0.1, 0.2, 40_000_000, 5, (0.5, -0.25, 0.125))
+    raw = pack_sample(rec)
+    assert len(raw) == 54 + 3 * 8
+    assert decode_to_worker(struct.pack("!I", 1) + raw) == (1, [rec])
+    bad = bytearray(pack_sample(rec._replace(applied=(0.0,) * APPLIED_HISTORY)))
+    bad[53] = APPLIED_HISTORY + 1  # the count byte
+    with pytest.raises(IpcError, match="applied"):
+        decode_to_worker(struct.pack("!I", 1) + bytes(bad) + bytes(8))

@@ -673,7 +673,11 @@ CTRL = Control(1, 2, 3, 4, Mode.DDPC, False, 0.2, (1.0,))
             UP,
             "applied",
         ),
-        (Sample(1, 2, 0.0, 0.0, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE, -1, (NAN,)), UP, "applied"),
+        (
+            Sample(1, 2, 0.0, 0.0, -1, -1, 0, 0, -1, Mode.HOLD, Source.NONE, -1, (NAN,)),
+            UP,
+            "applied",
+        ),
         (BindReply(NetTuple("10.0.0.1", 1), 130, MAX_HORIZON + 1, 100, 20_000, 0.1), DOWN, "140"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, 10, 100, 20_000, NAN), DOWN, "lambda"),
         (BindReply(NetTuple("10.0.0.1", 1), 130, 10, 100, 20_000, -0.5), DOWN, "lambda"),
