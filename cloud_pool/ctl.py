@@ -148,6 +148,11 @@ def format_status(status: dict[str, Any]) -> str:
             f"{_fmt(n['edge_delay_ms']):>8} {_fmt(n['cloud_ms']):>8} "
             f"{_fmt(n['loss_ratio']):>6} {n['skipped']:>7} {n['late']:>5}"
         )
+        if n.get("N") != n.get("N_design", n.get("N")) or n.get("policy_rejects"):
+            lines.append(
+                f"{'':>5} horizon: {n.get('horizon_reason')}; policy rejects "
+                f"{n.get('policy_rejects', 0)} (edge: {n.get('edge_policy')})"
+            )
     return "\n".join(lines)
 
 

@@ -314,11 +314,10 @@ class Fleet:
                 node.slot, min_innovation=policy.params.min_innovation
             ),
         )
-        if mode is Mode.PID:
-            if events:
-                # Out of DDPC: the PID takes over from the input applied last (it was not
-                # tracked sample by sample while DDPC ran: that would cost every node every step).
-                node.pid.track(node.last_u, node.reference, node.last_y)
+        if mode is Mode.PID and events:
+            # Out of DDPC: the PID takes over from the input applied last (it was not
+            # tracked sample by sample while DDPC ran: that would cost every node every step).
+            node.pid.track(node.last_u, node.reference, node.last_y)
         return events
 
     def forget(self, node_id: int) -> list[Event]:

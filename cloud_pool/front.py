@@ -56,6 +56,7 @@ from cloud_pool.ipc import (
     pack_sample,
 )
 from cloud_pool.pool import Assignment
+from cloud_pool.round_trip import HorizonSizer
 from cloud_pool.supervisor import History, Supervisor
 from common.bind import (
     BindCreated,
@@ -71,7 +72,16 @@ from common.bind import (
     SourceLimiter,
 )
 from common.config import CloudConfig, NodeConfig
-from common.protocol import Control, Goodbye, Mode, NetTuple, RejectReason, Sample
+from common.protocol import (
+    MAX_HORIZON,
+    Control,
+    Goodbye,
+    Mode,
+    NetTuple,
+    PolicyCode,
+    RejectReason,
+    Sample,
+)
 from telemetry.records import BindEvent, BindKind, ExchangeRecord, ModeSwitch, PoolStats
 
 if TYPE_CHECKING:
@@ -123,23 +133,44 @@ class NodeStats:
     gaps_filled: int = 0
     gap_restarts: int = 0  # long gaps that restarted the bootstrap
     gap_resumes: int = 0  # long gaps in DDPC: resumed on the kept predictor
+    horizon_changes: int = 0  # the delay-sized horizon rebuilt the node
+    policy_rejects: int = 0  # HELLOs refused: delay-aware here, the edge not ALIGNED
     failures: int = 0
     excitation_low: int = 0
 
 
+def extra_rows_allowed(config: NodeConfig) -> int:
+    """Most rows the delay-sized horizon may add: the node's key, ``columns / 3``, the datagram."""
+    room = min(config.columns // 3, MAX_HORIZON) - config.horizon
+    return max(0, min(config.delay_horizon_max_extra, room))
+
+
+def horizon_sizer(config: NodeConfig) -> HorizonSizer | None:
+    """The node's :class:`HorizonSizer`, None unless it is delay-aware with ``delay_horizon``."""
+    if not (config.delay_aware and config.delay_horizon):
+        return None
+    return HorizonSizer(config.horizon, config.sample_period_ns, extra_rows_allowed(config))
+
+
 class NodeState:
-    """One configured node as the front sees it."""
+    """One configured node as the front sees it.
+
+    ``config`` is the operator's (``horizon`` is ``N_design``); ``params`` what the worker
+    runs, its horizon grown by the :class:`HorizonSizer` of a delay-aware node.
+    """
 
     __slots__ = (
         "answered_k",
         "auto",
         "config",
+        "edge_policy",
         "forgotten",
         "history",
         "mode",
         "node_id",
         "params",
         "period_ns",
+        "sizer",
         "stats",
         "worker",
     )
@@ -149,20 +180,48 @@ class NodeState:
         self.config = config
         self.worker = worker
         self.auto = True
-        self.params = NodeParams.from_config(config)
+        self.sizer = horizon_sizer(config)
+        self.params = self._effective()
         self.period_ns = self.params.sample_period_ns
-        self.history = History(self.params.window)
+        self.history = History(self._history_size())
         self.mode = Mode.PID  # as the worker last reported it
         self.stats = NodeStats()
         self.answered_k = -1
         self.forgotten = False
+        #: The compensator policy of the edge's last HELLO (None: not heard yet).
+        self.edge_policy: PolicyCode | None = None
+
+    def _effective(self) -> NodeParams:
+        params = NodeParams.from_config(self.config, auto_switch=self.auto)
+        if self.sizer is None or not self.sizer.extra:
+            return params
+        return dataclasses.replace(params, horizon=self.sizer.horizon)
+
+    def _history_size(self) -> int:
+        # Room for the largest horizon the sizer may choose: a node grown while in DDPC
+        # is rebuilt from a full window and goes on in DDPC.
+        extra = 0 if self.sizer is None else self.sizer.max_extra
+        return self.params.window + 2 * (self.config.horizon + extra - self.params.horizon)
 
     def reconfigure(self, config: NodeConfig) -> None:
-        self.config = config
-        self.params = NodeParams.from_config(config, auto_switch=self.auto)
+        old, self.config = self.config, config
+        if self.sizer is None or (old.horizon, old.sample_period_ns, extra_rows_allowed(old)) != (
+            config.horizon, config.sample_period_ns, extra_rows_allowed(config)
+        ) or not (config.delay_aware and config.delay_horizon):  # fmt: skip
+            self.sizer = horizon_sizer(config)
+        self.params = self._effective()
         self.period_ns = self.params.sample_period_ns
-        if self.history.size != self.params.window:
-            self.history.resize(self.params.window)
+        size = self._history_size()
+        if self.history.size != size:
+            self.history.resize(size)
+
+    def horizon_reason(self) -> str:
+        """Why the node's horizon is what it is (``dpccs-ctl status``)."""
+        if self.sizer is not None:
+            return self.sizer.reason
+        if self.config.delay_aware:
+            return "design horizon: delay_horizon is off"
+        return "design horizon: not delay-aware"
 
     def configure_command(self) -> Configure:
         """Rebuild this node on its worker from the front's copy of its data."""
@@ -436,12 +495,30 @@ class FrontCore:
         return out
 
     def _hello(self, ev: HelloReceived, now_ns: int, created: bool) -> list[Datagram]:
+        node = self.nodes[ev.node_id]
+        node.edge_policy = ev.hello.policy
+        if node.config.delay_aware and ev.hello.policy is not PolicyCode.ALIGNED:
+            return [self._refuse_policy(node, ev)]
         if created and self.draining:
             # Draining: bound nodes stay served, none is added.
             self.endpoint.table.remove(ev.node_id)
             return [(self.endpoint.reject(ev.node_id, RejectReason.DRAINING), ev.source)]
         reply = self._bind_reply(ev.node_id, now_ns)
         return [] if reply is None else [reply]
+
+    def _refuse_policy(self, node: NodeState, ev: HelloReceived) -> Datagram:
+        """Delay-aware DDPC pins inputs the edge applies only under ALIGNED: no bind, a REJECT."""
+        self.endpoint.table.remove(node.node_id)
+        st = node.stats
+        st.policy_rejects += 1
+        if st.policy_rejects <= 3 or st.policy_rejects % 100 == 0:
+            log.warning(
+                "node %d: refused (POLICY_MISMATCH, #%d): delay_aware = true here, but its edge "
+                "runs compensator policy %s; delay-aware DDPC needs \"aligned\" at the edge "
+                "(or set delay_aware = false for this node)",
+                node.node_id, st.policy_rejects, ev.hello.policy.name.lower(),
+            )  # fmt: skip
+        return (self.endpoint.reject(node.node_id, RejectReason.POLICY_MISMATCH), ev.source)
 
     def _bind_reply(self, node_id: int, now_ns: int) -> Datagram | None:
         node = self.nodes[node_id]
@@ -458,6 +535,14 @@ class FrontCore:
         node = self.nodes[ev.node_id]
         s = ev.packet.message
         assert type(s) is Sample
+        sizer = node.sizer
+        if (
+            sizer is not None
+            and s.delay_us >= 0
+            and sizer.observe(s.delay_us * 1000, now_ns) is not None
+        ):
+            # Before this sample enters the history: the rebuilt node answers it.
+            self._resize_horizon(node)
         node.history.append(s.k, s.u, s.y)
         node.forgotten = False
         st = node.stats
@@ -482,6 +567,16 @@ class FrontCore:
         if not self.outboxes[worker].sample(ev.node_id, pack_sample(record)):
             st.dropped += 1
         self._dirty.add(worker)
+
+    def _resize_horizon(self, node: NodeState) -> None:
+        """The node's delay-sized horizon changed: its worker rebuilds it from the history."""
+        node.reconfigure(node.config)
+        node.stats.horizon_changes += 1
+        log.info("node %d: horizon N = %d (%s)", node.node_id, node.params.horizon,
+                 node.horizon_reason())  # fmt: skip
+        if self.alive[node.worker]:
+            self.outboxes[node.worker].drop_samples(node.node_id)
+        self._command(node, pack_command(node.configure_command()))
 
     def _guard_switch(self, node: NodeState, s: Sample, now_ns: int) -> None:
         """The edge's guard took the plant from the cloud's sequences, or gave it back."""
@@ -724,6 +819,12 @@ class FrontCore:
         node = self.node(node_id)
         if config.id != node.node_id or config.key_id != node.config.key_id:
             raise CommandError("a node's id and key cannot change at run time")
+        policy = node.edge_policy
+        if config.delay_aware and policy is not None and policy is not PolicyCode.ALIGNED:
+            raise CommandError(
+                f"delay_aware needs the aligned compensator policy at the edge; node "
+                f"{node.node_id}'s edge runs {policy.name.lower()}"
+            )
         node.reconfigure(config)
         if self.alive[node.worker]:
             self.outboxes[node.worker].drop_samples(node.node_id)
@@ -758,6 +859,11 @@ class FrontCore:
             "auto_switch": node.auto,
             "reference": p.reference,
             "N": p.horizon,
+            "N_design": node.config.horizon,
+            "horizon_reason": node.horizon_reason(),
+            "horizon_changes": st.horizon_changes,
+            "edge_policy": None if node.edge_policy is None else node.edge_policy.name.lower(),
+            "policy_rejects": st.policy_rejects,
             "j": p.columns,
             "lambda": p.lam,
             "collected": st.collected,

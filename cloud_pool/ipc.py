@@ -399,13 +399,13 @@ def decode_to_worker(raw: bytes) -> tuple[int, list[ToWorker]]:
     while pos < end:
         kind = raw[pos]
         if kind == RecordType.SAMPLE:
-            _, *fields, n = _unpack(_SAMPLE, raw, pos)
+            _, node, k, t_send, u, y, delay, t_recv, n = _unpack(_SAMPLE, raw, pos)
             pos += _SAMPLE.size
             if n > APPLIED_HISTORY:
                 raise IpcError(f"SAMPLE carries {n} applied inputs, at most {APPLIED_HISTORY}")
             applied = _unpack(_APPLIED[n], raw, pos)
             pos += _APPLIED[n].size
-            out.append(SampleRecord(*fields, applied))
+            out.append(SampleRecord(node, k, t_send, u, y, delay, t_recv, applied))
         elif kind == RecordType.CONFIGURE:
             _, node = _unpack(_CONFIGURE_HEAD, raw, pos)
             pos += _CONFIGURE_HEAD.size

@@ -1,4 +1,4 @@
-"""What delay-aware DDPC takes from the round trips a node measured: its committed count and horizon.
+"""What delay-aware DDPC takes from a node's measured round trips: committed count and horizon.
 
 Every SAMPLE carries ``delay_us``, the edge's measured total delay (send of a sample to
 receipt of its CONTROL, on the edge's clock). In ticks of ``Ts`` it decides two things of the

@@ -953,6 +953,21 @@ class NodeConfig:
             _Bool(), "Account for the measured delay in the prediction (beyond the paper)."
         ),
     )
+    delay_horizon: bool = field(
+        default=True,
+        metadata=_meta(
+            _Bool(),
+            "With delay_aware: horizon = horizon + ceil(p99 round trip / Ts), from the "
+            "node's measured delays (docs/cloud.md); false keeps horizon.",
+        ),
+    )
+    delay_horizon_max_extra: int = field(
+        default=defaults.DELAY_HORIZON_MAX_EXTRA,
+        metadata=_meta(
+            _Int(0, MAX_HORIZON),
+            "Most rows delay_horizon adds; also bounded by columns / 3 and the datagram.",
+        ),
+    )
     pid_kp: float = field(
         default=defaults.PID_KP, metadata=_meta(_GAIN, "Bootstrap PID proportional gain.")
     )

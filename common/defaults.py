@@ -97,3 +97,6 @@ GUARD_TURN_TIME_S: Final = 0.16
 GUARD_POSITION_NOISE_M: Final = 0.001
 GUARD_WINDOW: Final = 8
 GUARD_HOLD_S: Final = 1.0
+#: Most rows a delay-aware node's horizon grows by from its measured round trips (12 Ts =
+#: 240 ms at 50 Hz, the longest round trip the delay experiment covers).
+DELAY_HORIZON_MAX_EXTRA: Final = 12

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import random
 
 import numpy as np
@@ -69,7 +70,7 @@ def test_the_committed_count_covers_a_jittered_round_trip() -> None:
     loop.run(500)
     short = 0
     answers = loop.answers[start - 1 :]
-    for prev, a in zip(answers, answers[1:], strict=False):
+    for prev, a in itertools.pairwise(answers):
         pinned = _pinned(prev.values, prev.sample.k, a.values, a.sample.k)
         short += pinned < int(delays[a.sample.k])
     assert all(a.mode is Mode.DDPC for a in answers)
