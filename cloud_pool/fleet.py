@@ -23,11 +23,14 @@ Two more things a pool needs that a single controller does not:
   samples on both sides of the gap are not one trajectory. A bootstrap would put it back
   on PID for ``2N + j`` samples. Instead, if it was in DDPC, the predictor ``(Lw, Lu)`` of
   its last full window is kept (:attr:`SwitchPolicy.kept <cloud_pool.switching.SwitchPolicy.kept>`)
-  while a fresh window fills: after ``N`` new samples (a new past vector ``w_p``) the node is
-  controlled by DDPC again on the kept predictor, and once the window is full it continues on
-  the live one. The PID bridging those ``N`` samples
-  takes over with the plant's velocity across the gap
-  (:func:`~cloud_pool.switching.take_over`), as the bootstrap PID does after a restart.
+  while a fresh window fills, and the node is controlled by DDPC on it again at once: the
+  past vector ``w_p`` is bridged across the gap with the inputs the edge applied (its
+  samples carry the last 8) or walked along from the last sequence, and interpolated
+  outputs (:meth:`Fleet._bridged_past`); once the window is full it continues on the live
+  one. When an input of the last ``N - 1`` ticks is unknown (the edge ran its own fallback
+  past the sequence's end), a PID bridges ``N`` new samples instead, taking over with the
+  plant's velocity across the gap (:func:`~cloud_pool.switching.take_over`), as the
+  bootstrap PID does after a restart.
   ``silent_node_retention_s`` in the front bounds how long a silent node's data are kept
   for this.
 * **Restore.** :meth:`Fleet.configure` can rebuild a node from a history of samples (the

@@ -33,12 +33,14 @@ Manual control (:meth:`SwitchPolicy.request`): PID at once, and it disarms the a
 until DDPC is chosen again; DDPC as soon as the window is full and the excitation check passes.
 
 Lost samples (:meth:`SwitchPolicy.gap`). The window must hold consecutive samples. A gap of up to
-``max_gap`` samples is filled (the fleet puts in the inputs it had sent for those ticks and
-interpolates the outputs). A longer one restarts the bootstrap (the data no longer describe one
-trajectory), the PID taking over bumplessly with the plant's velocity (:func:`take_over`). If the
-node was in DDPC, the predictor ``(Lw, Lu)`` of its last full window is kept (**resume**): after
-``N`` new samples (a new past vector ``w_p``) the node is controlled by DDPC again on the kept
-predictor (``RESUMED``), and once the fresh window is full it continues on the live one.
+``max_gap`` samples is filled (the fleet puts in the inputs the edge applied for those ticks, as
+its samples report them, and interpolates the outputs). A longer one restarts the bootstrap (the
+data no longer describe one trajectory), the PID taking over bumplessly with the plant's velocity
+(:func:`take_over`). If the node was in DDPC, the predictor ``(Lw, Lu)`` of its last full window
+is kept (**resume**): the node is controlled by DDPC again on the kept predictor (``RESUMED``) as
+soon as the fleet has a past vector ``w_p`` (at once when it knows the inputs of the gap's last
+``N - 1`` ticks, else after ``N`` new samples), and once the fresh window is full it continues
+on the live one.
 """
 
 from __future__ import annotations
