@@ -16,8 +16,8 @@ import pytest
 from common.bind import CloudEndpoint, HelloReceived, SampleReceived
 from common.compensator import ActuatorLimits, Compensator, CompensatorPolicy
 from common.pid import Pid, PidParams
-from common.protocol import Control, Mode, NetTuple, Sample, Source
-from common.session import Bound, EdgeSession
+from common.protocol import APPLIED_HISTORY, Control, Mode, NetTuple, RejectReason, Sample, Source
+from common.session import Bound, EdgeSession, Rejected
 from edge_daemon.core import EdgeCore
 
 TS_NS = 20_000_000
@@ -228,3 +228,33 @@ def test_bad_datagrams_are_counted_not_raised() -> None:
     assert core.receive(b"\x00" * 40, CLOUD, 1) == []
     assert core.receive(b"junk", NetTuple("10.9.9.9", 1), 2) == []
     assert sum(core.counters.drops.values()) == 2
+
+
+def test_samples_carry_the_inputs_applied_at_the_previous_ticks() -> None:
+    core = make_core()
+    link = Link(core)
+    applied = {k: u for k, u, _, _ in link.run(range(30))}
+    by_k = {s.k: s for s in link.samples}
+    for k in range(12, 30):
+        assert by_k[k].applied == tuple(applied[k - 1 - i] for i in range(APPLIED_HISTORY))
+    first = min(by_k)
+    assert len(by_k[first].applied) == min(first, APPLIED_HISTORY)
+    # A skipped tick: the inputs before it are not the ticks right before the next one.
+    link.run(range(31, 33))
+    skipped, after = link.samples[-2:]
+    assert (skipped.k, skipped.applied, after.applied) == (31, (), (skipped.u,))
+
+
+def test_a_policy_mismatch_reject_leaves_the_plant_to_the_fallback() -> None:
+    core = make_core(CompensatorPolicy.PAPER)
+    link = Link(core)
+    link.run(range(10))
+    assert core.mode is Mode.DDPC
+    reject = link.cloud.reject(1, RejectReason.POLICY_MISMATCH)
+    events = core.receive(reject, CLOUD, link.now_ns(10))
+    assert [e.reason for e in events if isinstance(e, Rejected)] == [RejectReason.POLICY_MISMATCH]
+    assert not core.session.bound and core.counters.rejects == 1
+    # No samples while unbound; the held sequence runs out and the fallback PID takes over.
+    results = [core.tick(k, 0.2, link.now_ns(k, 0.01)) for k in range(10, 10 + 2 * HORIZON)]
+    assert all(not r.datagrams for r in results)
+    assert results[-1].mode is Mode.FALLBACK
