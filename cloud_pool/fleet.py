@@ -406,9 +406,9 @@ class Fleet:
                                      (1 - w) * node.last_y + w * rec.y))  # fmt: skip
                     events.append(node.policy.filled(rec.k, missing))
                 else:
-                    # Too long to describe one trajectory: collect a fresh window (the PID
-                    # takes over from the input just applied, bumplessly), keeping the last
-                    # predictor to resume DDPC on once N new samples exist.
+                    # Too long to describe one trajectory: collect a fresh window, keeping the
+                    # last predictor to resume DDPC on (at once if the gap's inputs are known,
+                    # else once N new samples exist; the PID takes over bumplessly meanwhile).
                     kept = node.policy.kept
                     if action is GapAction.SNAPSHOT:
                         kept = self._predictor(node)
