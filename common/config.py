@@ -663,6 +663,21 @@ class NodeConfig:
             "pinned in the sequence (beyond the paper; needs the edge's aligned policy).",
         ),
     )
+    delay_horizon: bool = field(
+        default=True,
+        metadata=meta(
+            Bool(),
+            "With delay_aware: horizon = horizon + ceil(p99 round trip / Ts), from the "
+            "node's measured delays (docs/cloud.md); false keeps horizon.",
+        ),
+    )
+    delay_horizon_max_extra: int = field(
+        default=defaults.DELAY_HORIZON_MAX_EXTRA,
+        metadata=meta(
+            Int(0, MAX_HORIZON),
+            "Most rows delay_horizon adds; also bounded by columns / 3 and the datagram.",
+        ),
+    )
     pid_kp: float = field(
         default=defaults.PID_KP, metadata=meta(_GAIN, "Bootstrap PID proportional gain.")
     )

@@ -148,9 +148,11 @@ def profile_file_text(delays: Sequence[int], ts: float) -> str:
 def node_keys(tuning: Tuning, policy: Policy, d: int) -> dict[str, TomlValue]:
     """cloud.toml keys of a loop: the tuning's, the policy's, the hand-sized horizon."""
     keys: dict[str, TomlValue] = dict(tuning.node)
-    if policy.delay_aware:
-        keys["delay_aware"] = True
+    # Explicit either way: the product's default may be on, and a delay-aware node is
+    # refused unless its edge runs the aligned compensator.
+    keys["delay_aware"] = policy.delay_aware
     if policy.hand_sized:
+        keys["delay_horizon"] = False
         cfg = resolve(tuning)
         horizon = cfg.horizon + d
         keys["horizon"] = horizon

@@ -51,8 +51,15 @@ SHIPPED = Tuning("shipped", "the product's defaults (cloud.toml without DDPC key
 #: dither the pool adds during DDPC.
 PAPER_PLAIN = Tuning(
     "paper",
-    "the paper's plain DDPC: j = 100 sliding window, no prefilter, no gating, no DDPC dither",
-    {"columns": 100, "ddpc_dither_rad": 0.0},
+    "the paper's plain DDPC: j = 100 sliding window, no prefilter, no gating, no DDPC dither, "
+    "no delay-aware law",
+    {
+        "columns": 100,
+        "ddpc_dither_rad": 0.0,
+        "column_gate": False,
+        "prefilter_hz": 0.0,
+        "delay_aware": False,
+    },
 )
 PID_ONLY = Tuning(
     "pid",
