@@ -678,21 +678,31 @@ class GuardConfig:
         default=defaults.GUARD_DECELERATION_M_S2,
         metadata=_meta(
             _Float(0.0, 100.0, lo_open=True),
-            "Largest acceleration the beam gives the ball (m/s²): m/(m + J_b/R²)·g·sin(α_max).",
+            "Acceleration the beam gives the ball at the gear angle deceleration_angle_rad "
+            "(m/s²): m/(m + J_b/R²)·g·sin(d/L·θ); proportionally less at smaller angles.",
+        ),
+    )
+    deceleration_angle_rad: float = field(
+        default=defaults.GUARD_DECELERATION_ANGLE_RAD,
+        metadata=_meta(
+            _Float(0.0, math.pi / 2, lo_open=True),
+            "That gear angle (rad); the braking angles are [actuator]'s min_rad and max_rad.",
         ),
     )
     reaction_time_s: float = field(
         default=defaults.GUARD_REACTION_TIME_S,
         metadata=_meta(
             _Float(0.0, 10.0),
-            "Dead time from reading y to the gear moving: a tick, the drive's round trip, "
-            "the servo's lag (s).",
+            "Lag from reading y until the gear follows that tick's command: the drive's "
+            "round trip and the servo's lag 2ζ/ωn (s).",
         ),
     )
-    turn_time_s: float = field(
-        default=defaults.GUARD_TURN_TIME_S,
+    gear_rate_rad_s: float = field(
+        default=defaults.GUARD_GEAR_RATE_RAD_S,
         metadata=_meta(
-            _Float(0.0, 10.0), "Time the gear takes from one angle limit to the other (s)."
+            _Float(0.0, 1000.0, lo_open=True),
+            "Fastest the gear turns, the servo's rate limit (rad/s); [actuator] "
+            "max_rate_rad_s, when lower, slows the braking command too.",
         ),
     )
     position_noise_m: float = field(
@@ -724,8 +734,9 @@ class GuardConfig:
             margin_m=self.margin_m,
             release_margin_m=self.release_margin_m,
             deceleration_m_s2=self.deceleration_m_s2,
+            deceleration_angle_rad=self.deceleration_angle_rad,
             reaction_time_s=self.reaction_time_s,
-            turn_time_s=self.turn_time_s,
+            gear_rate_rad_s=self.gear_rate_rad_s,
             position_noise_m=self.position_noise_m,
             window=self.window,
             hold_s=self.hold_s,
@@ -833,6 +844,13 @@ class EdgeConfig:
             yield (
                 "compensator.silence_limit_s",
                 f"got {limit:g} s; allowed: at least sample_period_s = {self.sample_period_s:g} s",
+            )
+        if self.guard.enabled and not self.actuator.min_rad < 0.0 < self.actuator.max_rad:
+            # The guard brakes at the actuator's limits: both ways only if 0 lies between.
+            yield (
+                "guard.enabled",
+                f"got true with [actuator] [{self.actuator.min_rad:g}, "
+                f"{self.actuator.max_rad:g}] rad; allowed: min_rad < 0 < max_rad, or false",
             )
 
 

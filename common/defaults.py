@@ -82,18 +82,20 @@ PID_DERIVATIVE_FILTER_N: Final = 10.0
 REFERENCE_M: Final = 0.2
 
 #: The edge's safety guard (common/guard.py), from the paper's ball-beam (docs/plant.md):
-#: a 0.4 m beam read from the lever end; the most the beam decelerates the ball is
-#: m/(m + J_b/R^2) g sin(d/L theta_max) = 0.714 * 9.81 * sin(0.1 * 45 deg) = 0.55 m/s^2
-#: (about 5/7 g sin for a rolling ball); the reaction is a tick, the drive's round trip
-#: and the servo's lag 2 zeta/wn = 0.04 s; the gear turns through its 90 degrees at
-#: 10 rad/s in 0.16 s. A 1 mm sensor (quantisation included), an 8-sample velocity fit.
+#: a 0.4 m beam read from the lever end; at the gear's 45 degrees the beam accelerates the
+#: ball by m/(m + J_b/R^2) g sin(d/L theta) = 0.714 * 9.81 * sin(0.1 * 45 deg) = 0.55 m/s^2
+#: (about 5/7 g sin for a rolling ball), proportionally less at smaller angles; the gear
+#: follows a command after the servo's lag 2 zeta/wn = 0.04 s plus the drive's round trip
+#: (below the 5 ms serial timeout) and turns at 10 rad/s. A 1 mm sensor (quantisation
+#: included), an 8-sample velocity fit.
 GUARD_LOW_END_M: Final = 0.0
 GUARD_HIGH_END_M: Final = 0.4
 GUARD_MARGIN_M: Final = 0.01
 GUARD_RELEASE_MARGIN_M: Final = 0.05
 GUARD_DECELERATION_M_S2: Final = 0.55
-GUARD_REACTION_TIME_S: Final = 0.06
-GUARD_TURN_TIME_S: Final = 0.16
+GUARD_DECELERATION_ANGLE_RAD: Final = 0.785398  # 45 degrees
+GUARD_REACTION_TIME_S: Final = 0.045
+GUARD_GEAR_RATE_RAD_S: Final = 10.0
 GUARD_POSITION_NOISE_M: Final = 0.001
 GUARD_WINDOW: Final = 8
 GUARD_HOLD_S: Final = 1.0

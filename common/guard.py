@@ -6,33 +6,46 @@ edge's local PID) could still recover it; the moment that is no longer certain,
 the trusted controller takes over, and it hands back only once the plant is
 well inside the recoverable region again.
 
-Each tick :meth:`SafetyGuard.update` takes the measured position ``y(k)`` and
-answers whether the guard holds the plant. Stdlib only, no clock: ``k`` is the
-tick index, times are multiples of the sample period.
+Each tick :meth:`SafetyGuard.update` takes the measured position ``y(k)``, the
+command about to be applied, ``u(k)`` (clamped, as the drive will get it), and
+the command applied at the previous tick, and answers whether the guard holds
+the plant. Stdlib only, no clock: ``k`` is the tick index, times are multiples
+of the sample period.
 
-Stopping condition
-------------------
-Towards the high end (the low end is the mirror image), from an estimated
-position ``p`` and velocity ``v`` at time ``t_c``, the worst the cloud's last
-command can do is keep accelerating the ball towards the end at ``a`` (the
-largest acceleration the beam gives, ``deceleration_m_s2``) until the trusted
-controller's braking acts. That takes
+The switching rule (one step of look-ahead)
+-------------------------------------------
+"If ``u(k)`` is applied for this tick and the trusted controller brakes from the
+next tick on, does the ball stop at least ``margin_m`` before either end?" If
+not, the trusted controller takes over now, so ``u(k)`` is never applied. Each
+tick the previous tick's answer (yes) is what keeps braking from now possible.
 
-* a dead time ``T_d``: the estimate's age (``t_c`` lies ``lag`` before now)
-  plus ``reaction_time_s`` (the tick, the drive's round trip, the servo's lag),
-  spent at ``+a``; then
-* the gear's turn from one angle limit to the other, ``turn_time_s``, over which
-  the acceleration ramps from ``+a`` to ``-a`` (a rate-limited servo); then
-* full braking at ``-a``.
+The guard is exact about what it knows and worst-case only about what it does
+not:
 
-The distance covered is, with ``v+ = max(v, 0)`` (moving away only helps)::
+* **The gear.** It follows the commands the edge applied, modelled as a servo
+  that starts to follow a command ``reaction_time_s`` after the tick (the
+  drive's round trip and the servo's lag ``2 zeta/wn``: the lag a second-order
+  loop's step response has on average) and then slews at ``gear_rate_rad_s``
+  until it is there (:func:`gear_path`). Before the first command, and over
+  ticks the edge skipped, the gear is unknown: it may be anywhere, and the guard
+  takes it at the angle limit towards the end it checks.
+* **Braking.** From tick ``k + 1`` the command is the actuator's limit away
+  from the end, reached in steps of the actuator's rate limit
+  (``[actuator] max_rate_rad_s``) when it has one: the gear turns from where it
+  is, ``(theta + theta_limit) / rate``, not always the full turn.
+* **The ball.** The beam accelerates the ball by ``a(theta) = a_max theta /
+  theta_a`` (``deceleration_m_s2`` at ``deceleration_angle_rad``); the angle
+  limits come from the actuator's limits. Along the gear's piecewise-linear
+  path the ball's motion is piecewise cubic and :func:`farthest_advance`
+  integrates it exactly, up to the moment it stands.
+* **The estimate** is not known exactly. It starts at the estimate's time (the
+  window's mean time, in the past) from the position and velocity widened
+  towards the end by :data:`CONFIDENCE_Z` standard errors each.
 
-    v1 = v+ + a T_d
-    d  = v+ T_d + a T_d^2 / 2  +  v1 T_t + a T_t^2 / 6  +  v1^2 / (2 a)
-
-The guard trips when ``p + z sigma_p + d(v + z sigma_v) > end - margin_m``,
-``sigma_p`` and ``sigma_v`` being the estimate's standard errors from the
-sensor noise (``position_noise_m``) and ``z`` = :data:`CONFIDENCE_Z`.
+The guard trips when ``p + z sigma_p + advance(v + z sigma_v) > end - margin_m``
+towards either end. Compared with taking ``+a_max`` towards the end over the
+whole dead time whatever was commanded, this does not fire while the commands
+in force accelerate the ball away from the end, or only gently towards it.
 
 Estimation
 ----------
@@ -44,22 +57,30 @@ judges the position alone at rest (a run starts with the ball lying still).
 
 Hysteresis
 ----------
-Once tripped the guard holds at least ``hold_s`` after the last tick it judged
-unsafe, and until the same condition,
-with ``release_margin_m`` (> ``margin_m``) in place of ``margin_m``, holds at
-both ends: a noisy estimate near the trip line does not chatter.
+Once tripped the guard holds at least ``hold_s`` after the last tick whose
+command it judged unsafe, and until the same condition, with
+``release_margin_m`` (> ``margin_m``) in place of ``margin_m``, holds at both
+ends for the command the cloud (or the fallback) proposes: a noisy estimate near
+the trip line does not chatter, and the plant is handed back only to a command
+that keeps it recoverable.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from common import defaults
+from common.compensator import ActuatorLimits
 
 #: Standard errors the estimate is widened by (one-sided 3 sigma: 0.13 % per tick).
 CONFIDENCE_Z = 3.0
+
+#: Samples older than this many windows are forgotten (a sensor that reports only
+#: non-finite values leaves the guard without an estimate, as before the first sample).
+_STALE_WINDOWS = 2
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +88,7 @@ class GuardParams:
     """The plant's physical limits as the guard sees them (SI units, sensor coordinate).
 
     Defaults are the paper's ball-beam (:mod:`common.defaults` says how they follow).
+    The gear's angle limits are the actuator's (:class:`SafetyGuard` takes them).
 
     Attributes
     ----------
@@ -77,12 +99,15 @@ class GuardParams:
     release_margin_m
         The same distance required before the guard hands back (hysteresis).
     deceleration_m_s2
-        Largest acceleration the beam can give the ball, > 0.
+        Acceleration the beam gives the ball at the gear angle
+        ``deceleration_angle_rad``, > 0; proportional to the angle below it.
+    deceleration_angle_rad
+        That gear angle, > 0.
     reaction_time_s
-        Dead time from measuring ``y`` until the trusted controller's command
-        moves the gear.
-    turn_time_s
-        Time the gear takes from one angle limit to the other.
+        Lag from reading ``y(k)`` until the gear follows the command of tick
+        ``k``: the drive's round trip and the servo's lag ``2 zeta / wn``.
+    gear_rate_rad_s
+        Fastest the gear turns (the servo's rate limit), > 0.
     position_noise_m
         Standard deviation of the sensor, quantisation included.
     window
@@ -101,8 +126,9 @@ class GuardParams:
     margin_m: float = defaults.GUARD_MARGIN_M
     release_margin_m: float = defaults.GUARD_RELEASE_MARGIN_M
     deceleration_m_s2: float = defaults.GUARD_DECELERATION_M_S2
+    deceleration_angle_rad: float = defaults.GUARD_DECELERATION_ANGLE_RAD
     reaction_time_s: float = defaults.GUARD_REACTION_TIME_S
-    turn_time_s: float = defaults.GUARD_TURN_TIME_S
+    gear_rate_rad_s: float = defaults.GUARD_GEAR_RATE_RAD_S
     position_noise_m: float = defaults.GUARD_POSITION_NOISE_M
     window: int = defaults.GUARD_WINDOW
     hold_s: float = defaults.GUARD_HOLD_S
@@ -114,8 +140,9 @@ class GuardParams:
             "margin_m",
             "release_margin_m",
             "deceleration_m_s2",
+            "deceleration_angle_rad",
             "reaction_time_s",
-            "turn_time_s",
+            "gear_rate_rad_s",
             "position_noise_m",
             "hold_s",
         ):
@@ -127,31 +154,130 @@ class GuardParams:
             raise ValueError("need 0 <= margin_m < release_margin_m")
         if 2.0 * self.release_margin_m >= self.high_end_m - self.low_end_m:
             raise ValueError("release_margin_m leaves no room between the ends")
-        if not self.deceleration_m_s2 > 0.0:
-            raise ValueError("deceleration_m_s2 must be > 0")
-        if min(self.reaction_time_s, self.turn_time_s, self.position_noise_m, self.hold_s) < 0:
+        for name in ("deceleration_m_s2", "deceleration_angle_rad", "gear_rate_rad_s"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if min(self.reaction_time_s, self.position_noise_m, self.hold_s) < 0:
             raise ValueError("times and the noise must be >= 0")
         if self.window < 3:
             raise ValueError(f"window must be at least 3 samples, got {self.window}")
 
+    @property
+    def acceleration_per_rad(self) -> float:
+        """The ball's acceleration per radian of gear angle (m/s^2/rad)."""
+        return self.deceleration_m_s2 / self.deceleration_angle_rad
 
-def stopping_distance(v: float, dead_s: float, turn_s: float, a: float) -> float:
-    """Worst distance the ball covers towards an end before it stands (module docstring).
+
+#: A gear angle over time: ``(t, theta)`` knots, linear between them, constant after the last.
+GearPath = list[tuple[float, float]]
+
+
+def _slew(theta: float, target: float, step: float) -> float:
+    """The angle after turning at most ``step`` from ``theta`` towards ``target``."""
+    if abs(target - theta) <= step:
+        return target
+    return theta + math.copysign(step, target - theta)
+
+
+def gear_path(theta0: float, targets: Sequence[tuple[float, float]], rate: float) -> GearPath:
+    """The guard's gear: slews at ``rate`` towards each target in turn.
 
     Parameters
     ----------
-    v
-        Velocity towards the end (m/s); negative is away from it.
-    dead_s
-        Time at full acceleration towards the end before braking starts to act.
-    turn_s
-        Time over which the acceleration ramps from ``+a`` to ``-a``.
-    a
-        Largest acceleration either way (m/s^2), > 0.
+    theta0
+        Angle at the first target's time (rad).
+    targets
+        ``(t, target)``: from time ``t`` the gear heads for ``target``; times
+        non-decreasing; the last target holds for ever.
+    rate
+        Slew rate (rad/s), > 0; ``inf`` jumps.
+
+    Returns
+    -------
+    GearPath
+        Starts at ``(targets[0][0], theta0)``, ends where the gear reaches the last target.
     """
-    v = max(v, 0.0)
-    v1 = v + a * dead_s
-    return v * dead_s + 0.5 * a * dead_s**2 + v1 * turn_s + a * turn_s**2 / 6.0 + v1 * v1 / (2 * a)
+    t, theta = targets[0][0], theta0
+    path: GearPath = [(t, theta)]
+    for i, (_, target) in enumerate(targets):
+        end = targets[i + 1][0] if i + 1 < len(targets) else math.inf
+        if end <= t:
+            continue
+        arrive = t + abs(target - theta) / rate
+        if arrive >= end:  # still turning when the next target comes
+            theta = _slew(theta, target, rate * (end - t))
+            t = end
+            path.append((t, theta))
+            continue
+        if target != theta:
+            path.append((arrive, target))
+            theta = target
+        if math.isfinite(end):
+            path.append((end, theta))
+        t = end
+    return path
+
+
+def _stationary_points(c2: float, c1: float, c0: float, h: float) -> list[float]:
+    """Roots of ``c2 s^2 + c1 s + c0`` in ``(0, h)``."""
+    if c2 == 0.0:
+        roots = [] if c1 == 0.0 else [-c0 / c1]
+    else:
+        disc = c1 * c1 - 4.0 * c2 * c0
+        if disc < 0.0:
+            return []
+        # The stable form: no cancellation between -c1 and the root of disc.
+        q = -0.5 * (c1 + math.copysign(math.sqrt(disc), c1))
+        roots = [q / c2] + ([c0 / q] if q != 0.0 else [])
+    return [s for s in roots if 0.0 < s < h]
+
+
+def farthest_advance(v0: float, t0: float, path: GearPath, gain: float) -> float:
+    """Farthest the ball gets towards an end from time ``t0`` on, before it stands.
+
+    Parameters
+    ----------
+    v0
+        Velocity towards the end at ``t0`` (m/s); negative is away from it.
+    t0
+        Start time, at or after the path's first knot.
+    path
+        The gear angle (rad, positive accelerates towards the end); its last
+        angle must brake (be negative), or the ball is never stopped.
+    gain
+        Acceleration per radian of gear angle (m/s^2/rad), > 0.
+
+    Returns
+    -------
+    float
+        The largest distance towards the end (m), >= 0; ``inf`` if the final
+        angle does not brake.
+    """
+    # The angle at t0, on the segment that holds it.
+    i = 0
+    while i + 1 < len(path) and path[i + 1][0] <= t0:
+        i += 1
+    if i + 1 < len(path) and path[i + 1][0] > path[i][0]:
+        (ta, tha), (tb, thb) = path[i], path[i + 1]
+        theta = tha + (thb - tha) * (max(t0, ta) - ta) / (tb - ta)
+    else:
+        theta = path[i][1]
+    t, a = t0, gain * theta
+    x, v, best = 0.0, v0, 0.0
+    for tk, thk in path[i + 1 :]:
+        a_next = gain * thk
+        h = tk - t
+        if h > 0.0:
+            jerk = (a_next - a) / h
+            for s in _stationary_points(0.5 * jerk, a, v, h):
+                best = max(best, x + v * s + a * s * s / 2 + jerk * s**3 / 6)
+            x, v = x + v * h + a * h * h / 2 + jerk * h**3 / 6, v + a * h + jerk * h * h / 2
+            best = max(best, x)
+        t, a = tk, a_next
+    # After the last knot the acceleration is constant.
+    if v > 0.0:
+        return max(best, x + v * v / (-2.0 * a)) if a < 0.0 else math.inf
+    return best if a <= 0.0 else math.inf
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,8 +295,8 @@ class GuardVerdict:
     position, velocity
         The estimate the decision was made on (at the window's mean time).
     clearance
-        Smallest distance, over both ends, between the worst stopping point and
-        the end (m); below ``margin_m`` it trips.
+        Smallest distance, over both ends, between the stopping point under the
+        proposed command and the end (m); below ``margin_m`` it trips.
     """
 
     engaged: bool
@@ -188,17 +314,35 @@ class SafetyGuard:
     ----------
     params
         Limits and margins.
+    limits
+        The actuator's limits, as every command is clamped to: the gear's angle
+        limits (braking is at the one away from the end) and the command's rate
+        limit. They must lie either side of 0, or the guard could not brake.
     sample_period_s
-        Ts, for the time axis of the velocity fit and the hold.
+        Ts, for the time axis of the velocity fit, the commands and the hold.
     """
 
-    def __init__(self, params: GuardParams, sample_period_s: float) -> None:
+    def __init__(self, params: GuardParams, limits: ActuatorLimits, sample_period_s: float) -> None:
         if not (math.isfinite(sample_period_s) and sample_period_s > 0.0):
             raise ValueError(f"sample period must be > 0, got {sample_period_s!r}")
+        if not limits.u_min < 0.0 < limits.u_max:
+            raise ValueError(
+                f"the guard brakes at the actuator's limits: they must lie either side of 0, "
+                f"got [{limits.u_min:g}, {limits.u_max:g}]"
+            )
         self.params = params
+        self.limits = limits
         self._ts = sample_period_s
+        self._gain = params.acceleration_per_rad
+        self._lag_ticks = params.reaction_time_s / sample_period_s
         self._hold_ticks = math.ceil(params.hold_s / sample_period_s - 1e-9)
         self._samples: deque[tuple[int, float]] = deque(maxlen=params.window)
+        # Commands in force on the gear: (tick from which, command); None = unknown. The
+        # first's segment holds the estimate's time; the gear's angle at the moment it
+        # starts to act is bounded by ``_gear`` (upper, lower).
+        self._commands: deque[tuple[int, float | None]] = deque()
+        self._gear = (limits.u_max, limits.u_min)
+        self._last_k: int | None = None
         self._engaged = False
         self._since = 0  # tick of the last trip
         self.entries = 0
@@ -209,8 +353,42 @@ class SafetyGuard:
         """Whether the trusted controller holds the plant (as of the last update)."""
         return self._engaged
 
+    def _record(self, k: int, previous: float | None) -> None:
+        """Append the command applied at the last tick; the gear is unknown over a gap."""
+        if previous is not None and not math.isfinite(previous):
+            previous = None
+        last = self._last_k
+        if last is None:
+            self._commands.append((k - 1 - math.ceil(self._lag_ticks), None))
+            if previous is not None:
+                self._commands.append((k - 1, previous))
+        else:
+            if k <= last:
+                raise ValueError(f"tick {k} does not follow tick {last}")
+            self._commands.append((last, previous))
+            if k > last + 1:
+                self._commands.append((last + 1, None))
+        self._last_k = k
+
+    def _forget(self, k: int) -> None:
+        """Drop stale samples, and the commands that ended before the oldest sample."""
+        samples = self._samples
+        while samples and samples[0][0] < k - _STALE_WINDOWS * self.params.window:
+            samples.popleft()
+        oldest = samples[0][0] if samples else k
+        commands = self._commands
+        lag, step = self._lag_ticks, self.params.gear_rate_rad_s * self._ts
+        while len(commands) >= 2 and commands[1][0] + lag <= oldest:
+            (j0, u), (j1, _) = commands.popleft(), commands[0]
+            hi, lo = self._gear
+            span = step * (j1 - j0)
+            self._gear = (
+                _slew(hi, self.limits.u_max if u is None else u, span),
+                _slew(lo, self.limits.u_min if u is None else u, span),
+            )
+
     def _estimate(self, k: int) -> tuple[float, float, float, float, float]:
-        """Position, velocity, their standard errors, and the estimate's age (s)."""
+        """Position, velocity, their standard errors, and the estimate's time (s, <= 0)."""
         samples = self._samples
         n = len(samples)
         sigma = self.params.position_noise_m
@@ -228,30 +406,73 @@ class SafetyGuard:
             velocity,
             sigma / math.sqrt(n),
             sigma / math.sqrt(sxx) / ts,
-            (k - t_mean) * ts,
+            (t_mean - k) * ts,
         )
 
-    def _clearance(self, p: float, v: float, sp: float, sv: float, age: float) -> float:
+    def _advance(self, toward: float, k: int, proposed: float, t_c: float, v: float) -> float:
+        """Farthest advance towards the end ``toward`` (+1 high, -1 low) from ``t_c``."""
+        limits, ts = self.limits, self._ts
+        # Angles as seen from that end: positive accelerates the ball towards it.
+        push, brake = (limits.u_max, limits.u_min) if toward > 0 else (-limits.u_min, -limits.u_max)
+        theta0 = toward * self._gear[0 if toward > 0 else 1]
+        lag = self.params.reaction_time_s
+        targets = [
+            ((j - k) * ts + lag, push if u is None else toward * u) for j, u in self._commands
+        ]
+        command = toward * proposed
+        targets.append((lag, command))
+        # The trusted controller's braking, in steps of the actuator's rate limit.
+        step = limits.max_rate * ts
+        m = 1
+        while command > brake:
+            command = max(brake, command - step)
+            targets.append((m * ts + lag, command))
+            m += 1
+        path = gear_path(theta0, targets, self.params.gear_rate_rad_s)
+        return farthest_advance(v, t_c, path, self._gain)
+
+    def _clearance(
+        self, k: int, proposed: float, p: float, v: float, sp: float, sv: float, t_c: float
+    ) -> float:
         prm = self.params
         z = CONFIDENCE_Z
-        dead = age + prm.reaction_time_s
-        a = prm.deceleration_m_s2
-        turn = prm.turn_time_s
-        high = prm.high_end_m - (p + z * sp + stopping_distance(v + z * sv, dead, turn, a))
-        low = (p - z * sp - stopping_distance(-v + z * sv, dead, turn, a)) - prm.low_end_m
+        high = prm.high_end_m - (p + z * sp + self._advance(1.0, k, proposed, t_c, v + z * sv))
+        low = p - z * sp - self._advance(-1.0, k, proposed, t_c, -v + z * sv) - prm.low_end_m
         return min(high, low)
 
-    def update(self, k: int, y: float) -> GuardVerdict:
-        """Judge tick ``k`` on the measurement ``y(k)``; ``k`` increases across calls.
+    def update(self, k: int, y: float, proposed: float, previous: float | None) -> GuardVerdict:
+        """Judge tick ``k``: may ``proposed`` be applied now, given ``y(k)``?
 
-        A non-finite ``y`` is not added to the estimate (the previous samples judge).
+        Parameters
+        ----------
+        k
+            The tick, increasing across calls.
+        y
+            The measurement ``y(k)``; a non-finite one is not added to the
+            estimate (the previous samples judge).
+        proposed
+            The command about to be applied at tick ``k``, clamped to the
+            actuator's limits: the cloud's, or the fallback's.
+        previous
+            The command applied at the previous call's tick (at ``k - 1`` on the
+            first call); ``None`` if none was (the gear is then unknown).
+
+        Raises
+        ------
+        ValueError
+            ``k`` does not increase, or ``proposed`` is not finite.
         """
+        if not math.isfinite(proposed):
+            raise ValueError(f"proposed command must be finite, got {proposed!r}")
+        self._record(k, previous)
         if math.isfinite(y):
             self._samples.append((k, y))
+        self._forget(k)
         if not self._samples:
             return GuardVerdict(self._engaged, False, False, math.nan, math.nan, math.nan)
-        p, v, sp, sv, age = self._estimate(k)
-        clearance = self._clearance(p, v, sp, sv, age)
+        proposed = min(max(proposed, self.limits.u_min), self.limits.u_max)
+        p, v, sp, sv, t_c = self._estimate(k)
+        clearance = self._clearance(k, proposed, p, v, sp, sv, t_c)
         prm = self.params
         entered = released = False
         if clearance < prm.margin_m:

@@ -140,10 +140,7 @@ class Pid:
             ball's velocity at the handover; when omitted (a one-off handover),
             the derivative restarts from ``y``.
         """
-        if dt is None:
-            self._derivative = 0.0
-        else:
-            self._advance_derivative(y, dt)
+        self._derivative = 0.0 if dt is None else self._derivative_at(y, dt)
         self._y_prev = y
         self._integral = self._clamp(u_applied) - self._p.kp * (r - y) - self._derivative
 
@@ -167,12 +164,9 @@ class Pid:
         ValueError
             ``dt`` is not finite and positive, or ``r`` or ``y`` is not finite.
         """
-        if not (math.isfinite(dt) and dt > 0.0):
-            raise ValueError(f"dt must be finite and > 0, got {dt!r}")
-        if not (math.isfinite(r) and math.isfinite(y)):
-            raise ValueError(f"r and y must be finite, got {r!r}, {y!r}")
+        self._check(r, y, dt)
         p = self._p
-        self._advance_derivative(y, dt)
+        self._derivative = self._derivative_at(y, dt)
         self._y_prev = y
         e = r - y
         unclamped = p.kp * e + self._integral + self._derivative
@@ -183,12 +177,29 @@ class Pid:
             self._integral += p.ki * e * dt
         return u
 
-    def _advance_derivative(self, y: float, dt: float) -> None:
+    def peek(self, r: float, y: float, dt: float) -> float:
+        """The input :meth:`update` would return now, leaving the state as it is.
+
+        For the safety guard, which judges a command before it is applied.
+        Arguments and errors as for :meth:`update`.
+        """
+        self._check(r, y, dt)
+        return self._clamp(self._p.kp * (r - y) + self._integral + self._derivative_at(y, dt))
+
+    @staticmethod
+    def _check(r: float, y: float, dt: float) -> None:
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+        if not (math.isfinite(r) and math.isfinite(y)):
+            raise ValueError(f"r and y must be finite, got {r!r}, {y!r}")
+
+    def _derivative_at(self, y: float, dt: float) -> float:
+        """The derivative term once the filter has seen ``y``, ``dt`` after the last sample."""
         if self._y_prev is None:
-            return
+            return self._derivative
         tf = self._tf
         # Backward Euler of D(s) = -Kd s / (1 + s Tf) acting on y.
-        self._derivative = (tf * self._derivative - self._p.kd * (y - self._y_prev)) / (tf + dt)
+        return (tf * self._derivative - self._p.kd * (y - self._y_prev)) / (tf + dt)
 
     def _clamp(self, u: float) -> float:
         return min(max(u, self._p.u_min), self._p.u_max)

@@ -10,7 +10,8 @@ socket, port or clock: the daemon (serial port + UDP) and the fake edge nodes
 Per tick ``k`` (the caller has just read ``y(k)`` from the drive)::
 
     choice = compensator.choose(k)            # element of the newest sequence
-    verdict = guard.update(k, y)              # can the ball still be stopped?
+    proposed = choice.u if FRESH/CONTINUED else the fallback PID's next output (clamped)
+    verdict = guard.update(k, y, proposed, u(k-1))   # stoppable if proposed is applied now?
     if verdict.engaged:            u = fallback PID   (mode GUARD, whatever the cloud sent)
     elif choice is FRESH/CONTINUED: u = choice.u   (mode of that sequence)
     else:                          u = fallback PID   (mode FALLBACK)
@@ -18,9 +19,9 @@ Per tick ``k`` (the caller has just read ``y(k)`` from the drive)::
     Sample(k, now, u, y, edge figures) -> cloud
 
 The :class:`~common.guard.SafetyGuard` (Simplex) has priority over the
-compensator: while it is engaged the cloud's sequences are received and held
-but not applied, and every SAMPLE says GUARD, so the cloud knows which of its
-sequences were overridden.
+compensator: it judges the command about to be applied, and while it is engaged
+the cloud's sequences are received and held but not applied, and every SAMPLE
+says GUARD, so the cloud knows which of its sequences were overridden.
 
 The fallback PID tracks every applied input, so taking over from the cloud is
 bumpless; handing back is immediate (the cloud's DDPC anchors on the inputs it
@@ -194,7 +195,17 @@ class EdgeCore:
         choice = self.compensator.choose(k, now_ns, self._u_prev)
         source = choice.source
         from_cloud = source is Source.FRESH or source is Source.CONTINUED
-        verdict = None if self.guard is None else self.guard.update(k, y)
+        limits = self.compensator.limits
+        verdict = None
+        if self.guard is not None:
+            proposed = (
+                choice.u
+                if from_cloud
+                else limits.clamp(
+                    self.fallback.peek(self.reference, y, self._dt), self._u_prev, self._dt
+                )
+            )
+            verdict = self.guard.update(k, y, proposed, self._u_prev)
         if verdict is not None and verdict.engaged:
             if verdict.entered:
                 self.counters.guard_entries += 1
@@ -203,7 +214,7 @@ class EdgeCore:
                 # The derivative filter kept tracking y, so braking starts at once.
                 self.fallback.restart_integral()
             self.counters.guard_ticks += 1
-            u = self.compensator.limits.clamp(
+            u = limits.clamp(
                 self.fallback.update(self.reference, y, self._dt), self._u_prev, self._dt
             )
             mode = Mode.GUARD
@@ -219,7 +230,8 @@ class EdgeCore:
                 # counted as a fallback).
                 self.counters.fallback_entries += 1
             self.counters.fallback_ticks += 1
-            u = self.compensator.limits.clamp(
+            # The output peek() gave the guard: same state, same arguments.
+            u = limits.clamp(
                 self.fallback.update(self.reference, y, self._dt), self._u_prev, self._dt
             )
             mode = Mode.FALLBACK

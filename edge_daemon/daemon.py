@@ -180,7 +180,7 @@ def build_core(config: EdgeConfig, cloud: NetTuple, internal: NetTuple, epoch: i
         fallback=Pid(config.fallback.params(limits)),
         reference=config.fallback.reference_m,
         sample_period_ns=config.sample_period_ns,
-        guard=None if guard is None else SafetyGuard(guard, config.sample_period_s),
+        guard=None if guard is None else SafetyGuard(guard, limits, config.sample_period_s),
     )
 
 

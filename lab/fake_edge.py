@@ -269,7 +269,7 @@ class FakeNode:
             sample_period_ns=spec.sample_period_ns,
             guard=None
             if spec.guard is None
-            else SafetyGuard(spec.guard, spec.sample_period_ns / 1e9),
+            else SafetyGuard(spec.guard, limits, spec.sample_period_ns / 1e9),
         )
         self.schedule = TickSchedule(spec.sample_period_ns / 1e9, start_ns / 1e9)
         self._send(self.core.start(start_ns))

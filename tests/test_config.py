@@ -257,6 +257,10 @@ EDGE_REJECTIONS: list[tuple[str, object, str, str]] = [
     ("actuator.safe_rad", 0.9, "actuator.safe_rad", "[min_rad, max_rad] = [-0.8, 0.8]"),
     ("actuator.max_rate_rad_s", 0.0, "actuator.max_rate_rad_s", "number in (0, inf]"),
     ("actuator.max_rate_rad_s", -math.inf, "actuator.max_rate_rad_s", "number in (0, inf]"),
+    ("actuator", {"min_rad": 0.0, "max_rad": 0.8}, "guard.enabled", "min_rad < 0 < max_rad"),
+    ("guard", {"gear_rate_rad_s": 0.0}, "guard.gear_rate_rad_s", "number in (0, 1000]"),
+    ("guard", {"deceleration_angle_rad": 2.0}, "guard.deceleration_angle_rad", "(0, 1.5708]"),
+    ("guard", {"turn_time_s": 0.16}, "guard.turn_time_s", "unknown key"),
     ("compensator", {"policy": "smith"}, "compensator.policy", '"aligned", "paper", "off"'),
     ("compensator", {"policy": 1}, "compensator.policy", '"aligned", "paper", "off"'),
     (
@@ -294,6 +298,18 @@ def test_edge_rejection_names_file_key_and_allowed(
     assert (err.file, err.key) == (str(path), key)
     assert str(err).startswith(f"{path}: {key}: ")
     assert allowed in err.problem
+
+
+def test_the_guard_gets_its_keys_and_can_be_disabled(cfg_dir: Path) -> None:
+    table = edge_table()
+    table["guard"] = {"gear_rate_rad_s": 3.0, "reaction_time_s": 0.085}
+    params = load_edge_config(write(cfg_dir, table, "edge.toml")).guard.params()
+    assert params is not None
+    assert (params.gear_rate_rad_s, params.reaction_time_s) == (3.0, 0.085)
+    # Without the guard the actuator may be one-sided (nothing has to brake both ways).
+    table["guard"] = {"enabled": False}
+    table["actuator"] = {"min_rad": 0.0, "max_rad": 0.8}
+    assert load_edge_config(write(cfg_dir, table, "edge.toml")).guard.params() is None
 
 
 CLOUD_REJECTIONS: list[tuple[str, object, str, str]] = [

@@ -97,6 +97,18 @@ def test_track_every_sample_keeps_the_derivative_warm() -> None:
     assert u == pytest.approx(u_applied - 9.0 * 0.1 * TS, abs=1e-9)
 
 
+def test_peek_is_the_next_update_and_changes_nothing() -> None:
+    pid = Pid(PidParams(u_min=-0.8, u_max=0.8))
+    for i in range(30):
+        y = 0.1 + 0.004 * i
+        before = pid.integral
+        peeked = [pid.peek(0.2, y, TS) for _ in range(3)]
+        assert pid.integral == before
+        assert peeked == [pid.update(0.2, y, TS)] * 3
+    with pytest.raises(ValueError, match="finite"):
+        pid.peek(0.2, math.nan, TS)
+
+
 def test_reset_to_starts_from_the_given_input() -> None:
     pid = Pid()
     for _ in range(20):

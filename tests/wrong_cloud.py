@@ -39,6 +39,12 @@ DEFAULT_GUARD = GuardParams()
 WrongAnswer = Callable[[Sample], Sequence[float]]
 
 
+def correct_pid(reference: Callable[[int], float] = lambda k: REFERENCE) -> WrongAnswer:
+    """A right cloud: the bootstrap PID, its reference ``reference(k)`` (a step, say)."""
+    pid = Pid(PidParams(u_min=-LIMIT, u_max=LIMIT))
+    return lambda s: (pid.update(reference(s.k), s.y, TS),) * HORIZON
+
+
 def sign_flipped() -> WrongAnswer:
     """The bootstrap PID with its sign flipped: positive feedback, off the beam."""
     pid = Pid(PidParams(u_min=-LIMIT, u_max=LIMIT))
@@ -79,6 +85,8 @@ class Run:
     guard_ticks: int
     modes: list[Mode] = field(default_factory=list)
     u: list[float] = field(default_factory=list)
+    y: list[float] = field(default_factory=list)  # as measured
+    position: list[float] = field(default_factory=list)  # true
 
 
 def run_wrong_cloud(
@@ -91,8 +99,14 @@ def run_wrong_cloud(
     ticks: int = 1500,
     guard: GuardParams | None = DEFAULT_GUARD,
     servo_rate: float = 10.0,
+    servo_wn: float = 40.0,
+    reference: Callable[[int], float] = lambda k: REFERENCE,
 ) -> Run:
-    """``ticks`` ticks of the ball-beam under ``answer``; ``guard=None`` runs without one."""
+    """``ticks`` ticks of the ball-beam under ``answer``; ``guard=None`` runs without one.
+
+    ``reference(k)`` is the reference the cloud's sequences carry (the edge's fallback
+    follows it); ``servo_rate`` and ``servo_wn`` are the plant's servo.
+    """
     plant = BallBeam(
         BallBeamParams(
             noise_std=noise,
@@ -100,6 +114,7 @@ def run_wrong_cloud(
             seed=seed,
             initial_position=initial,
             servo_rate_limit=servo_rate,
+            servo_natural_frequency=servo_wn,
         )
     )
     limits = ActuatorLimits(-LIMIT, LIMIT, 0.0)
@@ -118,7 +133,7 @@ def run_wrong_cloud(
         fallback=Pid(PidParams(u_min=-LIMIT, u_max=LIMIT)),
         reference=REFERENCE,
         sample_period_ns=TS_NS,
-        guard=None if guard is None else SafetyGuard(guard, TS),
+        guard=None if guard is None else SafetyGuard(guard, limits, TS),
     )
     cloud = CloudEndpoint({1: (1, KEY)}, counter_epoch=0)
     to_edge: list[bytes] = []
@@ -130,9 +145,12 @@ def run_wrong_cloud(
         for d in to_edge:
             core.receive(d, CLOUD, now_ns + TS_NS // 2 - TS_NS)
         to_edge.clear()
-        result = core.tick(k, plant.output()[0], now_ns + 1000)
+        measured = plant.output()[0]
+        result = core.tick(k, measured, now_ns + 1000)
         run.modes.append(result.mode)
         run.u.append(result.u)
+        run.y.append(measured)
+        run.position.append(plant.true_position)
         plant.step([result.u], TS)
         y = plant.true_position
         closest = min(closest, y, plant.params.beam_length - y)
@@ -149,7 +167,7 @@ def run_wrong_cloud(
                     s = ev.packet.message
                     assert isinstance(s, Sample)
                     control = Control(
-                        s.k, s.t_send_ns, 0, 0, Mode.DDPC, False, REFERENCE, tuple(answer(s))
+                        s.k, s.t_send_ns, 0, 0, Mode.DDPC, False, reference(s.k), tuple(answer(s))
                     )
                     out = cloud.send(1, control, now)
                 if out is not None:
