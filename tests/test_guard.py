@@ -450,15 +450,17 @@ def step_at(k_step: int, before: float, after: float) -> Callable[[int], float]:
     return lambda k: before if k < k_step else after
 
 
-#: (initial position, reference before, reference after the step at tick 100).
-NORMAL = {
-    "0.05 to 0.2": (0.05, REFERENCE, REFERENCE),
-    "0.35 to 0.2": (0.35, REFERENCE, REFERENCE),
-    "step 0.2 to 0.25": (0.2, 0.2, 0.25),
-    "step 0.25 to 0.2": (0.25, 0.25, 0.2),
-    "step 0.2 to 0.35": (0.2, 0.2, 0.35),
-    "step 0.1 to 0.25": (0.1, 0.1, 0.25),
-}
+#: (initial position, reference before, reference after the step at tick 100, seed): from
+#: rest 15 cm off the reference (five noise seeds: the conservative rule's trips there
+#: depend on the noise), and 5 and 15 cm steps.
+NORMAL = [
+    *((f"0.05 to 0.2, seed {seed}", 0.05, REFERENCE, REFERENCE, seed) for seed in range(5)),
+    *((f"0.35 to 0.2, seed {seed}", 0.35, REFERENCE, REFERENCE, seed) for seed in range(5)),
+    ("step 0.2 to 0.25", 0.2, 0.2, 0.25, 5),
+    ("step 0.25 to 0.2", 0.25, 0.25, 0.2, 5),
+    ("step 0.2 to 0.35", 0.2, 0.2, 0.35, 5),
+    ("step 0.1 to 0.25", 0.1, 0.1, 0.25, 5),
+]
 
 
 @pytest.mark.parametrize("sensor", SENSORS)
@@ -468,14 +470,14 @@ def test_a_correct_cloud_is_left_alone_where_the_conservative_rule_took_over(
     """The bootstrap PID from 15 cm off its reference, and 5 and 15 cm steps: no entry."""
     noise, quantisation = SENSORS[sensor]
     old = {}
-    for name, (initial, before, after) in NORMAL.items():
+    for name, initial, before, after, seed in NORMAL:
         reference = step_at(100, before, after)
         run = run_wrong_cloud(
             correct_pid(reference),
             initial=initial,
             noise=noise,
             quantisation=quantisation,
-            seed=5,
+            seed=seed,
             ticks=400,
             reference=reference,
         )

@@ -97,6 +97,8 @@ def test_twenty_nodes_each_hold_their_own_reference(pool: Pool) -> None:
     for i in ids:
         rec = fleet.nodes[i].record
         assert rec.fresh_modes_since(switch_tick(rec)) == {Mode.DDPC}
+        # The bootstrap's transient from 0.1 m is normal operation: the guard stays out.
+        assert Mode.GUARD not in {Mode(m) for m in rec.mode}, f"node {i}"
 
 
 def test_kill_9_worker_nodes_get_sequences_within_1_s_and_stay_ddpc(pool: Pool) -> None:
