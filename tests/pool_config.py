@@ -62,6 +62,7 @@ def write_config(
     columns: int = 100,
     lam: float = 0.01,
     dither: float = 0.01,
+    delay_aware: bool = False,
     references: dict[int, float] | None = None,
 ) -> Path:
     """A cloud.toml in ``directory`` serving ``node_ids`` on loopback; its path.
@@ -87,6 +88,8 @@ def write_config(
                 "columns": columns,
                 "lambda": lam,
                 "dither_rad": dither,
+                # The product's default is on; the tests opt in where they test it.
+                "delay_aware": delay_aware,
                 "u_min_rad": -0.8,
                 "u_max_rad": 0.8,
                 "reference_m": refs.get(node, 0.2),

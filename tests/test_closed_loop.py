@@ -15,7 +15,7 @@ import pytest
 from common.protocol import Mode
 from lab.closed_loop import LoopCase, ddpc_at, run_loops, step_figures, step_figures_of
 from lab.plant import BallBeamParams
-from lab.tunings import DEMO, PID_ONLY
+from lab.tunings import DEMO, PID_ONLY, resolve, window_full_s
 from lab.wan.impairments import FixedDelay, Link
 from lab.wan.profiles import PROFILES
 
@@ -106,7 +106,7 @@ def test_step_figures_of_a_known_response() -> None:
 
 def test_ddpc_at_reads_the_mode_of_the_steps_tick() -> None:
     case = LoopCase("d", BallBeamParams(initial_position=0.1, **FAST), node=DEMO.node)
-    (trace,) = run_loops([case], 5.0)
+    (trace,) = run_loops([case], window_full_s(resolve(DEMO)) + 3.0)
     assert trace.first_ddpc_s is not None
     assert not ddpc_at(trace, trace.first_ddpc_s - 0.02)
     assert ddpc_at(trace, trace.first_ddpc_s)

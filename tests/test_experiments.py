@@ -138,7 +138,7 @@ def test_the_wrong_cloud_row_counts_end_contacts() -> None:
 
 
 def test_the_step_comes_20_s_after_the_tunings_window_is_full() -> None:
-    long_window = dataclasses.replace(SHIPPED, node={"columns": 400})
+    long_window = dataclasses.replace(SHIPPED, node={"columns": 1000})
     assert robustness.step_time_s(long_window) == pytest.approx(
         window_full_s(resolve(long_window)) + 20.0, abs=0.01
     )
@@ -244,9 +244,9 @@ def test_the_hand_sized_horizon_grows_with_d_and_keeps_its_window() -> None:
     keys = delay_sweep.node_keys(SHIPPED, hand, 4)
     assert keys["horizon"] == cfg.horizon + 4
     assert keys["columns"] == max(cfg.columns - 8, 3 * (cfg.horizon + 4))
-    assert keys["delay_aware"] is True
+    assert keys["delay_aware"] is True and keys["delay_horizon"] is False
     plain = delay_sweep.node_keys(SHIPPED, delay_sweep.POLICIES_BY_NAME["aligned"], 4)
-    assert plain == dict(SHIPPED.node)
+    assert plain == {**SHIPPED.node, "delay_aware": False}
 
 
 def test_a_tiny_sweep_runs_through_to_results(tmp_path: Path) -> None:
