@@ -437,7 +437,8 @@ class Fleet:
                     past = self._bridged_past(node, rows, rec) if kept is not None else None
                     rows.clear()
                     y_before = node.last_y
-                    self._reset(node)
+                    # The gated store's columns are whole trajectories: they survive the gap.
+                    self._reset(node, keep_data=True)
                     take_over(node.pid, node.reference, y_before, (rec.u, rec.y),
                               missing + 1, node.dt)  # fmt: skip
                     events.append(node.policy.restarted(rec.k, missing, kept))
@@ -707,8 +708,8 @@ class Fleet:
         seqs: np.ndarray = out[:, :, 0]
         return seqs
 
-    def _reset(self, node: _Node) -> None:
-        node.block.ddpc.reset(np.array([node.slot], dtype=np.intp))
+    def _reset(self, node: _Node, *, keep_data: bool = False) -> None:
+        node.block.ddpc.reset(np.array([node.slot], dtype=np.intp), keep_data=keep_data)
         node.restart()
 
     def _remove(self, node_id: int) -> None:

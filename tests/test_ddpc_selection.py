@@ -167,3 +167,28 @@ def test_prefilter_reset_restarts_on_the_next_sample() -> None:
 def test_prefilter_refuses_a_cutoff_outside_zero_to_nyquist(bad: float) -> None:
     with pytest.raises(ValueError, match="cut-off"):
         OutputPrefilter(bad, 0.02)
+
+
+def test_a_long_gap_restarts_the_window_but_keeps_the_gated_columns() -> None:
+    """After a gap the samples around it are not one trajectory, but the kept columns are."""
+    rng = np.random.default_rng(6)
+
+    def run(keep_data: bool) -> float:
+        ddpc = BatchedDdpc(1, 4, 30, lam=1e-3, gate_max_age=100_000)
+        y = 0.0
+        for k in range(400):
+            u = (1.0 if (k // 15) % 2 else -1.0) if k < 120 else 0.0
+            y = 0.9 * y + 0.1 * u
+            ddpc.push([u], [y + 1e-3 * rng.normal()])
+            if ddpc.ready[0]:
+                ddpc.compute(0.0)
+        ddpc.reset([0], keep_data=keep_data)  # the gap
+        for _ in range(200):  # a whole new window at rest
+            ddpc.push([0.0], [1e-3 * rng.normal()])
+            if ddpc.ready[0]:
+                ddpc.compute(0.0)
+        assert ddpc.store is not None
+        return float(np.abs(ddpc.store.columns(0)).max())
+
+    assert run(keep_data=True) > 0.5
+    assert run(keep_data=False) < 0.05

@@ -254,14 +254,21 @@ class BatchedDdpc:
         """:func:`~cloud_pool.ddpc.excitation.check_excitation` of one plant's window."""
         return check_excitation(self.hankel(plant), min_innovation=min_innovation, rtol=rtol)
 
-    def reset(self, plants: ArrayLike | None = None) -> None:
+    def reset(self, plants: ArrayLike | None = None, *, keep_data: bool = False) -> None:
         """Forget the selected plants' data (a slot handed to a new plant starts empty).
 
         Parameters
         ----------
         plants
             Plant indices; default all.
+        keep_data
+            Restart only the sample window (a long gap: the samples on both sides are
+            not one trajectory) and keep the gated store's columns, which still are
+            (:meth:`GramPredictor.hold <cloud_pool.ddpc.predictor.GramPredictor.hold>`).
         """
         idx = self._window.index(plants)
         self._window.reset(idx)
-        self._predictor.reset(idx)
+        if keep_data:
+            self._predictor.hold(idx)
+        else:
+            self._predictor.reset(idx)

@@ -230,6 +230,8 @@ class GramPredictor:
         self._lu = np.zeros((b, d.n_y, d.n_u))
         self._lw_wp = np.zeros((b, d.n_y))
         self._stale = np.ones(b, dtype=bool)
+        self._held = np.zeros(b, dtype=bool)  # the store outlives a window restart (hold)
+        self._has_data = np.zeros(b, dtype=bool)  # the store was filled once
         self._since_refresh = np.zeros(b, dtype=np.intp)
         self._peak_trace = np.zeros(b)
         self._n_refreshes = np.zeros(b, dtype=np.intp)
@@ -246,8 +248,10 @@ class GramPredictor:
         if slide.filled is not None:
             # Plants still filling need no Gram; one that just filled gets it built exactly.
             for b in slide.filled:
-                if self._store is not None:
+                if self._store is not None and not self._held[b]:
                     self._store.fill(int(b), self._window.columns(int(b)))
+                self._held[b] = False
+                self._has_data[b] = True
                 # Phase b % refresh_every staggers later refreshes of plants that filled together.
                 self.refresh(int(b), since=int(b) % self._refresh_every)
         moved = slide.moved
@@ -321,8 +325,23 @@ class GramPredictor:
         x = scipy.linalg.solve_triangular(r_zz, r_yz.T, lower=True, trans="T").T
         return np.ascontiguousarray(x[:, : d.n_w]), np.ascontiguousarray(x[:, d.n_w :])
 
+    def hold(self, idx: IndexArray) -> None:
+        """Keep the data of plants ``idx`` whose window restarts (a long gap in their samples).
+
+        With a column store the kept columns are whole trajectories, still valid: the Gram
+        matrix stays, and when the new window is full its columns go through the gate
+        instead of replacing the store. Without one, the same as :meth:`reset`.
+        """
+        empty = idx[~self._has_data[idx]] if self._store is not None else idx
+        self.reset(empty)
+        kept = idx[self._has_data[idx]] if self._store is not None else idx[:0]
+        self._held[kept] = True
+        self._stale[kept] = True
+
     def reset(self, idx: IndexArray) -> None:
         """Forget the plants ``idx`` (their window was reset)."""
+        self._held[idx] = False
+        self._has_data[idx] = False
         if self._store is not None:
             self._store.reset(idx)
         self._gram[idx] = 0.0
