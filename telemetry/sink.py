@@ -96,6 +96,14 @@ DEFAULT_CAPACITY = 65_536
 #: (benchmarks/telemetry_cost.py).
 ADAPTIVE_INTERVAL_S = (0.5, 2.0)
 ADAPTIVE_S_PER_NODE = 0.02
+#: The batching interval when the only output is a file (``flush_interval_s=None``):
+#: nobody watches a file live, and each chunk costs about 1.7 kB of its own (Arrow
+#: schema, column metadata) besides its rows. Half-second chunks made recordings
+#: twice what ``rerun rrd optimize`` makes of them; 10 s chunks (500 rows at 50 Hz)
+#: are within 5 % of it, and cost a twentieth of the chunks' CPU. What waits meanwhile
+#: is numpy columns, about 300 B per record (12 MB for 40 nodes at 50 Hz), and the
+#: record queue's capacity still ends a batch early.
+FILE_INTERVAL_S = 10.0
 #: How often the logger takes the queued records and turns exchanges into numpy
 #: columns, between batches. Records that die this young never reach the garbage
 #: collector's oldest generation: 2 s of 100 nodes' records waiting in the queue
@@ -164,8 +172,10 @@ class SinkConfig:
         Records the queue holds before dropping the oldest; also the most the
         logger holds before it logs a batch early.
     flush_interval_s
-        How often the logger logs a batch; ``None`` adapts it to the number of
-        nodes (0.5 s for up to 25 nodes, up to 2 s at 100).
+        How often the logger logs a batch; ``None``: every
+        :data:`FILE_INTERVAL_S` when the only output is the file, else adapted to
+        the number of nodes for a live view (0.5 s for up to 25 nodes, up to 2 s
+        at 100).
     drain_interval_s
         How often the logger takes the queued records, between batches.
     sample_period_s
@@ -1172,9 +1182,16 @@ class TelemetrySink:
             if stopping:
                 return
 
+    @property
+    def batch_interval_s(self) -> float:
+        """How long the logger waits between batches now (each batch makes one chunk per entity)."""
+        return self._interval()
+
     def _interval(self) -> float:
         if self._config.flush_interval_s is not None:
             return self._config.flush_interval_s
+        if self._config.connect_url is None and not self._config.serve:
+            return FILE_INTERVAL_S
         low, high = ADAPTIVE_INTERVAL_S
         return min(max(ADAPTIVE_S_PER_NODE * len(self._nodes), low), high)
 

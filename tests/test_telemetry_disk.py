@@ -23,9 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from pool_config import BIN, pool_status, write_config
+from pool_config import pool_status, write_config
 from rerun.chunk import RrdReader
 
+from lab.harness import console_script
 from telemetry import layout
 from telemetry.sink import SinkConfig, TelemetrySink
 
@@ -172,7 +173,7 @@ def test_a_hung_recording_file_does_not_hang_the_pool(tmp_path: Path) -> None:
     os.mkfifo(fifo)
     path = write_config(tmp_path, [1], workers=1)
     proc = subprocess.Popen(
-        [str(BIN / "dpccs-cloud"), "serve", "--config", str(path), "--rrd", str(fifo)],
+        [console_script("dpccs-cloud"), "serve", "--config", str(path), "--rrd", str(fifo)],
         stderr=subprocess.PIPE,
         text=True,
     )
