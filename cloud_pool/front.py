@@ -7,7 +7,8 @@ datagrams and worker batches out); :class:`Front` is the asyncio shell around it
 
 Path of one sample::
 
-    datagram ──▶ CloudEndpoint.receive (structure, rate limit, HMAC, replay, bind)
+    datagram ──▶ PoolSocket: the kernel's arrival stamp is t_recv (cloud_pool/udp.py)
+             ──▶ CloudEndpoint.receive (structure, rate limit, HMAC, replay, bind)
              ──▶ SampleReceived: history.append, Outbox[worker of node].sample
     flush    ──▶ one batch per worker and loop iteration (credit permitting)
     worker   ──▶ RESULT (node, k, mode, values, t_recv, t_done)
@@ -27,11 +28,9 @@ still sent (the later elements are useful to an edge walking along it), flagged
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import logging
 import math
-import socket
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
@@ -57,6 +56,7 @@ from cloud_pool.ipc import (
 )
 from cloud_pool.pool import Assignment
 from cloud_pool.supervisor import History, Supervisor
+from cloud_pool.udp import PoolSocket
 from common.bind import (
     BindCreated,
     BindEvicted,
@@ -340,6 +340,9 @@ class FrontCore:
         self.unknown_records = 0
         #: Answers whose CONTROL could not be sealed (non-finite values: a worker bug).
         self.bad_answers = 0
+        #: Datagrams the kernel dropped before the front read them (the socket's
+        #: receive buffer full), as the socket last reported; the shell sets it.
+        self.kernel_drops = 0
 
     # --- workers ---------------------------------------------------------------------
 
@@ -656,11 +659,17 @@ class FrontCore:
                     nodes_served=len(self.endpoint.table),
                     packets_in=self.packets_in,
                     packets_out=self.packets_out,
-                    drops={r.value: n for r, n in self.endpoint.drops.items() if n},
+                    drops={reason: n for reason, n in self._drops().items() if n},
                     worker_restarts=worker_restarts,
                     worker_load=load,
                 )
             )
+
+    def _drops(self) -> dict[str, int]:
+        """Dropped datagrams by reason: the endpoint's, and the kernel's (``kernel_overflow``)."""
+        drops = {r.value: n for r, n in self.endpoint.drops.items()}
+        drops["kernel_overflow"] = self.kernel_drops
+        return drops
 
     def goodbyes(self, now_ns: int) -> list[Datagram]:
         """A GOODBYE to every bound node (shutdown)."""
@@ -798,7 +807,7 @@ class FrontCore:
             "binds_expired": self.endpoint.table.expired,
             "packets_in": self.packets_in,
             "packets_out": self.packets_out,
-            "drops": {r.value: n for r, n in self.endpoint.drops.items()},
+            "drops": self._drops(),
             "front_dropped": self._dropped_before + sum(o.dropped for o in self.outboxes),
             "unknown_records": self.unknown_records,
             "bad_answers": self.bad_answers,
@@ -811,18 +820,6 @@ class FrontCore:
 
 
 # --- the asyncio shell ---------------------------------------------------------------------
-
-
-class _Udp(asyncio.DatagramProtocol):
-    def __init__(self, front: Front) -> None:
-        self._front = front
-
-    def datagram_received(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        self._front.on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable from an edge that went away: nothing to do.
-        self._front.icmp_errors += 1
 
 
 class Front:
@@ -840,6 +837,9 @@ class Front:
         Monotonic clock, integer nanoseconds (shared with the workers: system-wide).
     wall
         Wall clock in seconds (the downlink counter epoch, with ``pool.counter_file``).
+    stamp_clock
+        The clock the kernel stamps received datagrams on (``CLOCK_REALTIME``, ns),
+        read with ``clock`` to turn a stamp into an arrival on ``clock``.
 
     Raises
     ------
@@ -855,20 +855,20 @@ class Front:
         telemetry: TelemetrySink | None = None,
         clock: Callable[[], int] = time.monotonic_ns,
         wall: Callable[[], float] = time.time,
+        stamp_clock: Callable[[], int] = time.time_ns,
     ) -> None:
         self.config = config
         epoch = advance_epoch_file(config.pool.counter_file, wall(), "pool.counter_file")
         self.core = FrontCore(config, workers=workers, counter_epoch=epoch, telemetry=telemetry)
         self._clock = clock
-        self._transport: asyncio.DatagramTransport | None = None
+        self._stamp_clock = stamp_clock
+        self._socket: PoolSocket | None = None
         self._supervisor: Supervisor | None = None
         self._flush_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._timer: asyncio.TimerHandle | None = None
         self.started_ns = clock()
         self.stopped = asyncio.Event()
-        #: ICMP errors the socket reported (unreachable edges).
-        self.icmp_errors = 0
         #: Worker batches that did not decode (that worker was killed).
         self.bad_batches = 0
 
@@ -881,9 +881,9 @@ class Front:
     @property
     def address(self) -> tuple[str, int]:
         """The UDP socket's bound address."""
-        assert self._transport is not None
-        sockname = self._transport.get_extra_info("sockname")
-        return str(sockname[0]), int(sockname[1])
+        assert self._socket is not None
+        bound = self._socket.address
+        return bound.host, bound.port
 
     async def start(self, ctx: Any) -> None:
         """Start the workers, then open the socket (so no sample arrives unrouted)."""
@@ -899,20 +899,14 @@ class Front:
             clock=lambda: self._clock() / 1e9,
         )
         self._supervisor.start()
-        listen = self.config.listen
-        family = socket.AF_INET6 if ":" in listen.host else socket.AF_INET
-        sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
-            for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
-                with contextlib.suppress(OSError):
-                    sock.setsockopt(socket.SOL_SOCKET, opt, UDP_BUFFER)
-            sock.bind((listen.host, listen.port))
+            listen = self.config.listen
+            sock = PoolSocket(NetTuple(listen.host, listen.port), UDP_BUFFER, self._clock())
         except OSError:
-            sock.close()
             self._supervisor.close()
             raise
-        transport, _ = await loop.create_datagram_endpoint(lambda: _Udp(self), sock=sock)
-        self._transport = transport
+        self._socket = sock
+        loop.add_reader(sock.fileno(), self._readable)
         self._timer = loop.call_later(HOUSEKEEPING_S, self._housekeeping)
 
     # callbacks from the supervisor
@@ -941,20 +935,25 @@ class Front:
 
     # the socket
 
-    def on_datagram(self, data: bytes, addr: tuple[Any, ...]) -> None:
-        """One datagram from the UDP socket."""
-        out = self.core.receive(data, NetTuple(addr[0], addr[1]), self._clock())
-        if out:
-            self._send(out)
-        if self.core.has_pending:
+    def _readable(self) -> None:
+        """Datagrams waiting on the UDP socket, each received at its kernel arrival stamp."""
+        sock = self._socket
+        assert sock is not None
+        core = self.core
+        for data, source, arrival_ns in sock.receive(self._clock(), self._stamp_clock()):
+            out = core.receive(data, source, arrival_ns)
+            if out:
+                self._send(out)
+        core.kernel_drops = sock.counters.kernel_drops
+        if core.has_pending:
             self._schedule_flush()
 
     def _send(self, out: list[Datagram]) -> None:
-        transport = self._transport
-        if transport is None:
+        sock = self._socket
+        if sock is None:
             return
         for data, dest in out:
-            transport.sendto(data, (dest.host, dest.port))
+            sock.send(data, dest)
 
     def _schedule_flush(self) -> None:
         if not self._flush_scheduled and self._loop is not None:
@@ -980,7 +979,7 @@ class Front:
         out = self.core.status(self._clock())
         sup = self.supervisor
         out["uptime_s"] = round((self._clock() - self.started_ns) / 1e9, 3)
-        out["listen"] = "{}:{}".format(*self.address) if self._transport is not None else None
+        out["listen"] = "{}:{}".format(*self.address) if self._socket is not None else None
         out["workers"] = [
             {
                 "index": i,
@@ -995,7 +994,7 @@ class Front:
             for i in range(sup.workers)
         ]
         out["bad_batches"] = self.bad_batches
-        out["icmp_errors"] = self.icmp_errors
+        out["socket"] = None if self._socket is None else dataclasses.asdict(self._socket.counters)
         return out
 
     def set_reference(self, node: object, value: object) -> float:
@@ -1046,5 +1045,7 @@ class Front:
         await asyncio.sleep(0)
         if self._supervisor is not None:
             self._supervisor.close()
-        if self._transport is not None:
-            self._transport.close()
+        if self._socket is not None:
+            if self._loop is not None:
+                self._loop.remove_reader(self._socket.fileno())
+            self._socket.close()

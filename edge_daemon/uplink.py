@@ -10,19 +10,10 @@ chooses ``u(k)``, so no CONTROL that arrived in time is missed.
 What the compensator needs from a CONTROL besides its content is *when it
 arrived*: the delay it measures (the ``paper`` policy's tau, the samples'
 ``delay_us``, the STATUS line) is arrival time minus the echoed send time. The
-kernel stamps every datagram as it is received (``SO_TIMESTAMPNS_NEW``, Linux
-5.1 and later; ``SO_TIMESTAMPNS_OLD`` before), on ``CLOCK_REALTIME``. The stamp's
-age on that clock, taken at the read, is subtracted from the monotonic ``now``:
-the arrival on the monotonic clock, to within the realtime clock's slew over a
-few milliseconds (NTP slews at most 500 ppm: under 10 µs). A realtime clock
-step between arrival and read would make the age meaningless, so the arrival is
-kept within ``[since_ns, now_ns]``: the caller's promise that nothing read now
-arrived before ``since_ns`` (its previous read). A datagram without a stamp
-(counted in ``unstamped``) is taken as arrived at ``now_ns``. The kernel turns
-its receive stamps on in deferred work after the first socket on the machine
-asks for them: a datagram received in that moment is stamped when it is read,
-which looks the same as one that has just arrived (only the first ones after
-start, if any).
+kernel stamps every datagram as it is received and counts what the full queue
+dropped (:mod:`common.kernel_rx`, shared with the pool); the arrival is kept
+within ``[since_ns, now_ns]``, ``since_ns`` being the previous read. A datagram
+without a stamp (counted in ``unstamped``) is taken as arrived at ``now_ns``.
 
 The socket is connected, so the kernel drops datagrams from anyone but the
 cloud (whatever is read is the cloud's) and reports ICMP errors (the cloud
@@ -33,14 +24,13 @@ ever queued: a sample the socket's buffer cannot take is dropped and counted
 
 from __future__ import annotations
 
-import contextlib
 import ipaddress
 import select
 import socket
-import struct
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from common.kernel_rx import ANCILLARY_BYTES, KernelReceive
 from common.protocol import NetTuple
 
 #: Largest datagram read whole from the cloud (the protocol's are at most 1200 bytes).
@@ -51,18 +41,6 @@ RECEIVE_BYTES = 4096
 #: behind a flood (the session drops the flood before any HMAC), and what the
 #: buffer cannot take the kernel drops and counts (``kernel_drops``).
 RECEIVE_BATCH = 512
-# Python's socket module names neither option. The values are asm-generic's (x86,
-# ARM, RISC-V, PowerPC, s390: every architecture Debian runs on a small board).
-_SO_TIMESTAMPNS_NEW = 64  # struct __kernel_timespec: two int64, whatever the word size
-_SO_TIMESTAMPNS_OLD = 35  # struct timespec: two C longs
-_STAMP_FORMATS = {
-    _SO_TIMESTAMPNS_NEW: struct.Struct("=qq"),
-    _SO_TIMESTAMPNS_OLD: struct.Struct("@ll"),  # native: a C long is the word size
-}
-_SO_RXQ_OVFL = 40  # the receive queue's drop count, with each datagram (uint32)
-_OVERFLOW = struct.Struct("=I")
-_ANCILLARY_BYTES = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(_OVERFLOW.size)
-_NS = 1_000_000_000
 _MSG_TRUNC = int(socket.MSG_TRUNC)  # a plain int: IntFlag's & runs in Python
 
 
@@ -141,9 +119,7 @@ class Uplink:
             sock.close()
             raise
         self._sock = sock
-        self._stamp = _enable_stamps(sock)
-        with contextlib.suppress(OSError):  # Linux 2.6.33 and later
-            sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+        self._kernel = KernelReceive(sock)
         # Asked before each read: an empty socket then costs no BlockingIOError.
         self._ready = select.poll()
         self._ready.register(sock.fileno(), select.POLLIN)
@@ -156,7 +132,7 @@ class Uplink:
     @property
     def stamped(self) -> bool:
         """Whether the kernel stamps received datagrams (False: arrival taken at the read)."""
-        return self._stamp is not None
+        return self._kernel.stamped
 
     def receive(
         self, now_ns: int, wall_ns: int, since_ns: int
@@ -181,12 +157,12 @@ class Uplink:
         """
         out: list[Datagram] = []
         error: OSError | None = None
-        sock, stamp, counters, ready = self._sock, self._stamp, self.counters, self._ready
+        sock, kernel, counters, ready = self._sock, self._kernel, self.counters, self._ready
         for _ in range(RECEIVE_BATCH):
             if not ready.poll(0):  # nothing waiting (an ICMP error shows as POLLERR)
                 break
             try:
-                data, ancillary, flags, _ = sock.recvmsg(RECEIVE_BYTES, _ANCILLARY_BYTES)
+                data, ancillary, flags, _ = sock.recvmsg(RECEIVE_BYTES, ANCILLARY_BYTES)
             except BlockingIOError:
                 break
             except OSError as exc:  # a connected UDP socket reports ICMP errors here
@@ -197,22 +173,12 @@ class Uplink:
                 counters.truncated += 1
                 continue
             counters.received += 1
-            arrival = -1
-            for level, kind, payload in ancillary:
-                if level != socket.SOL_SOCKET:
-                    continue
-                if stamp is not None and kind == stamp[0]:
-                    seconds, nanoseconds = stamp[1].unpack_from(payload)
-                    age = wall_ns - (seconds * _NS + nanoseconds)
-                    arrival = max(since_ns, now_ns - max(age, 0))
-                elif kind == _SO_RXQ_OVFL:
-                    # The socket's drops before this datagram was queued (sent only
-                    # once there was one).
-                    (counters.kernel_drops,) = _OVERFLOW.unpack_from(payload)
+            arrival = kernel.arrival(ancillary, now_ns, wall_ns, since_ns)
             if arrival < 0:
                 counters.unstamped += 1
                 arrival = now_ns
             out.append(Datagram(data, arrival))
+        counters.kernel_drops = kernel.kernel_drops
         return out, error
 
     def send(self, datagrams: list[bytes]) -> OSError | None:
@@ -234,14 +200,3 @@ class Uplink:
     def close(self) -> None:
         """Release the socket (idempotent)."""
         self._sock.close()
-
-
-def _enable_stamps(sock: socket.socket) -> tuple[int, struct.Struct] | None:
-    """Ask the kernel to stamp received datagrams: the option that took, and its layout."""
-    for option in (_SO_TIMESTAMPNS_NEW, _SO_TIMESTAMPNS_OLD):
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, option, 1)
-        except OSError:
-            continue
-        return option, _STAMP_FORMATS[option]
-    return None
