@@ -128,6 +128,13 @@ DISK_RESERVE_BYTES = 1 << 20
 #: Footer (manifest) bytes kept free per chunk written: Rerun 0.41 writes about 2 kB
 #: per chunk of ours at close (a column summary per component), 70 B for a bare one.
 FOOTER_BYTES_PER_CHUNK = 3072
+#: Chunks a recording file holds before the sink ends it (footer written) and goes on
+#: in the next, ``run.1.rrd``, ``run.2.rrd`` …: Rerun keeps every chunk's footer entry
+#: in memory until the file is closed, about 0.6 kB a chunk, so one endless file is
+#: endless memory (40 nodes at half-second batches: 11 MB a minute). 8192 chunks keep
+#: it under 5 MB: a segment is 10 s batches of 40 nodes for about 5 minutes, or 3
+#: nodes' for an hour.
+SEGMENT_CHUNKS = 8192
 #: ``delay/offset`` gets a row when the estimate moved this much since its last row.
 OFFSET_DEADBAND_NS = 100_000
 
@@ -193,6 +200,11 @@ class SinkConfig:
         Free space the recording leaves on its file system: once less would be
         left (with room for the footer and the next batch), the recording ends
         there, complete. 0 turns the check off.
+    segment_chunks
+        Chunks per recording file: then the file is ended (footer written) and
+        the recording goes on in ``<stem>.1<suffix>``, ``<stem>.2<suffix>`` …,
+        each starting with the static data, so that Rerun's memory for the
+        footer stays bounded. 0: one file, however long.
     """
 
     recording_id: str
@@ -212,6 +224,7 @@ class SinkConfig:
     close_timeout_s: float = 15.0
     open_timeout_s: float = OPEN_TIMEOUT_S
     disk_reserve_bytes: int = DISK_RESERVE_BYTES
+    segment_chunks: int = SEGMENT_CHUNKS
 
     @classmethod
     def new(cls, **options: object) -> SinkConfig:
@@ -291,6 +304,22 @@ def config_from_args(args: argparse.Namespace, **options: object) -> SinkConfig 
     return config
 
 
+def segment_path(path: Path, segment: int) -> Path:
+    """The file of a recording's ``segment`` (0: ``path`` itself, then ``<stem>.<n><suffix>``)."""
+    return path if segment == 0 else path.with_name(f"{path.stem}.{segment}{path.suffix}")
+
+
+def _attach_file(path: Path, stream: rr.RecordingStream, bp: rrb.Blueprint) -> None:
+    # Opened here first, without the GIL, and held until Rerun has it open: Rerun
+    # opens the file holding the GIL, so a hung disk (or a pipe nobody reads) would
+    # stop the whole process.
+    held = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        stream.set_sinks(rr.FileSink(path), default_blueprint=bp)
+    finally:
+        os.close(held)
+
+
 def _check_port_free(host: str, port: int) -> None:
     """Raise ``OSError`` if ``host:port`` is taken: Rerun's server only logs that."""
     family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
@@ -318,6 +347,8 @@ class OutputStats:
         ended for lack of disk space (also counted in the drops).
     error
         File only: why the recording ended early (``None`` while it is written).
+    segments
+        File only: files of the recording begun so far (see ``segment_chunks``).
     """
 
     batches_sent: int
@@ -326,6 +357,7 @@ class OutputStats:
     records_pending: int = 0
     write_errors: int = 0
     error: str | None = None
+    segments: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -403,9 +435,14 @@ class _Output:
         self._records_file = name == "file" and config.rrd_path is not None
         self.write_errors = 0
         self.lost: str | None = None
-        self._chunks_written = 0
+        self._path = config.rrd_path  # the current segment's file
+        self._segment = 0
+        self._chunks_written = 0  # into the current segment
         self._largest_batch = 0  # bytes the file grew by at most per batch
         self._size = 0
+        # The static chunks logged so far by entity (the newest each), which start
+        # every next segment, so that each file is complete on its own.
+        self._statics: dict[str, Chunk] = {}
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{name}", daemon=True)
         self._thread.start()
 
@@ -427,6 +464,7 @@ class _Output:
                 self.records_pending,
                 self.write_errors,
                 self.lost,
+                self._segment + 1 if self._records_file else 0,
             )
 
     def _run(self) -> None:
@@ -449,7 +487,7 @@ class _Output:
                 item, records = self._queue.popleft()
                 stopping = self._stopping
             if self._records_file:
-                if not self._write_file(stream, item):
+                if not self._write_file(item):
                     with self._cond:
                         self.write_errors += 1
                         self.batches_dropped += 1
@@ -471,7 +509,7 @@ class _Output:
             with self._cond:
                 self.batches_sent += 1
                 self._account(delivered, records)
-        self._finish(stream)
+        self._finish(self._stream)
 
     @staticmethod
     def _delivered(stream: rr.RecordingStream, timeout_s: float) -> bool:
@@ -492,18 +530,23 @@ class _Output:
             self.batches_pending += 1
             self.records_pending += records
 
-    def _write_file(self, stream: rr.RecordingStream, item: _Item) -> bool:
+    def _write_file(self, item: _Item) -> bool:
         """Write one item to the recording and flush it; ``False`` if it was not written.
 
-        Before writing: if the file system would be left with less than the
-        reserve, end the recording here (its footer written). After: a failed
-        flush means Rerun's writer gave up; the file then ends where it broke.
+        Before writing: if the segment is full, go on in the next; if the file
+        system would be left with less than the reserve, end the recording here
+        (its footer written). After: a failed flush means Rerun's writer gave up;
+        the file then ends where it broke.
         """
         if self.lost is not None:
             return False
-        path = self._config.rrd_path
-        assert path is not None
         chunks = 0 if isinstance(item, rrb.Blueprint) else len(item)
+        limit = self._config.segment_chunks
+        full = 0 < limit < self._chunks_written + chunks and self._chunks_written > 0
+        if full and not self._next_segment():
+            return False
+        stream, path = self._stream, self._path
+        assert stream is not None and path is not None
         if self._config.disk_reserve_bytes > 0:
             try:
                 fs = os.statvfs(path.parent)
@@ -519,8 +562,10 @@ class _Output:
         try:
             if isinstance(item, rrb.Blueprint):
                 stream.send_blueprint(item, make_active=True, make_default=True)
+                self._blueprint = item
             else:
                 rr.send_chunks(item, recording=stream)
+                self._statics.update((c.entity_path, c) for c in item if c.is_static)
             stream.flush()
         except Exception as exc:  # Rerun raises a bare RuntimeError when its writer died
             self._lose(None, f"write failed: {exc}")
@@ -532,6 +577,33 @@ class _Output:
             size = self._size
         self._largest_batch = max(self._largest_batch, size - self._size)
         self._size = size
+        return True
+
+    def _next_segment(self) -> bool:
+        """End the segment (footer written), open the next with the static data; ``False``: lost."""
+        old, path = self._stream, self._path
+        assert old is not None and self._config.rrd_path is not None
+        try:
+            old.flush()
+            old.disconnect()  # the footer goes in here, and Rerun forgets its entries
+        except Exception as exc:  # Rerun raises a bare RuntimeError when its writer died
+            self._lose(None, f"closing segment {path} failed: {exc}")
+            return False
+        following = segment_path(self._config.rrd_path, self._segment + 1)
+        try:
+            stream = rr.RecordingStream(APPLICATION_ID, recording_id=self._config.recording_id)
+            _attach_file(following, stream, self._blueprint)
+            rr.send_chunks([*self._static, *self._statics.values()], recording=stream)
+        except Exception as exc:  # a bad path, the disk: as when the first file fails
+            with self._cond:
+                self._path = following
+            self._lose(None, f"cannot open the next segment: {exc}")
+            return False
+        with self._cond:
+            self._stream, self._path = stream, following
+            self._segment += 1
+        self._chunks_written = self._size = 0
+        log.info("telemetry: recording goes on in %s (segment %d)", following, self._segment)
         return True
 
     def _lose(self, stream: rr.RecordingStream | None, why: str) -> None:
@@ -547,7 +619,7 @@ class _Output:
         log.error(
             "telemetry: recording %s stopped (%s); %s; later batches are dropped (counted "
             "in the telemetry status as write_errors)",
-            self._config.rrd_path,
+            self._path,
             why,
             ending,
         )
@@ -1016,19 +1088,7 @@ class TelemetrySink:
     ) -> dict[str, Callable[[rr.RecordingStream, rrb.Blueprint], None]]:
         out: dict[str, Callable[[rr.RecordingStream, rrb.Blueprint], None]] = {}
         if config.rrd_path is not None:
-            path = config.rrd_path
-
-            def to_file(stream: rr.RecordingStream, bp: rrb.Blueprint) -> None:
-                # Opened here first, without the GIL, and held until Rerun has it open:
-                # Rerun opens the file holding the GIL, so a hung disk (or a pipe nobody
-                # reads) would stop the whole process.
-                held = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
-                try:
-                    stream.set_sinks(rr.FileSink(path), default_blueprint=bp)
-                finally:
-                    os.close(held)
-
-            out["file"] = to_file
+            out["file"] = functools.partial(_attach_file, config.rrd_path)
         if config.connect_url is not None:
             # Built here so that a malformed URL raises in the constructor.
             grpc = rr.GrpcSink(config.connect_url)

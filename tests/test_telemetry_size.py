@@ -1,4 +1,5 @@
-"""A recording is no larger than 1.2x what ``rerun rrd optimize`` makes of it.
+"""A recording is no larger than 1.2x what ``rerun rrd optimize`` makes of it, and split
+into files before Rerun's memory for its footer grows large.
 
 Rerun pays about 1.7 kB per chunk besides the rows, and the sink makes one chunk
 per entity per node per batch: the batching interval decides the file's size. Three
@@ -19,8 +20,9 @@ import pytest
 from rerun.chunk import RrdReader
 
 from common.protocol import Mode, Source
+from telemetry import layout
 from telemetry.records import ExchangeRecord
-from telemetry.sink import SinkConfig, TelemetrySink
+from telemetry.sink import SinkConfig, TelemetrySink, segment_path
 
 NODES = 3
 RATE_HZ = 50
@@ -94,3 +96,47 @@ def test_recording_is_within_1_2x_of_its_optimized_size(tmp_path: Path) -> None:
     size, best = path.stat().st_size, optimized.stat().st_size
     assert _chunks(path) >= _chunks(optimized)  # the optimized copy is the reference
     assert size <= 1.2 * best, (size, best, _chunks(path), _chunks(optimized))
+
+
+def test_a_long_recording_goes_on_in_segments_each_complete(tmp_path: Path) -> None:
+    # Rerun keeps a footer entry per chunk in memory until the file closes: a
+    # recording ends a file every segment_chunks chunks and goes on in the next.
+    path = tmp_path / "run.rrd"
+    rng = random.Random(8)
+    config = SinkConfig.new(rrd_path=path, node_ids=tuple(range(NODES)), segment_chunks=40)
+    sink = TelemetrySink(config)
+    ticks = 10 * RATE_HZ
+    try:
+        for k in range(ticks):
+            for node in range(NODES):
+                sink.submit(_exchange(node, k, rng))
+            if (k + 1) % RATE_HZ == 0:  # a batch a second: about 20 chunks each
+                assert sink.flush(timeout_s=60)
+    finally:
+        stats = sink.close()
+    found = set(tmp_path.glob("run*.rrd"))
+    files = [segment_path(path, i) for i in range(len(found))]
+    assert set(files) == found
+    assert stats.outputs["file"].segments == len(files) >= 4
+    assert stats.outputs["file"].write_errors == 0 and stats.outputs["file"].records_dropped == 0
+    outputs: dict[str, list[int]] = {}
+    for file in files:
+        # Each file ends with its footer and starts with the static data.
+        verified = subprocess.run(
+            [_rerun(), "rrd", "verify", str(file)], capture_output=True, text=True, timeout=120
+        )
+        assert verified.returncode == 0, verified.stderr
+        chunks = list(RrdReader(file).stream())
+        assert len(chunks) <= 40 + 20  # one batch may still start a segment at the limit
+        static = {c.entity_path for c in chunks if c.is_static}
+        assert layout.POOL_CONFIG in static
+        assert layout.node_path(0, layout.INPUT) in static  # the legend names
+        for c in chunks:
+            if c.entity_path.endswith("/" + layout.OUTPUT) and not c.is_static:
+                outputs.setdefault(c.entity_path, []).extend(
+                    c.to_record_batch().column("k").to_pylist()
+                )
+    # Together the files hold every row once.
+    assert {p: sorted(ks) for p, ks in outputs.items()} == {
+        layout.node_path(n, layout.OUTPUT): list(range(ticks)) for n in range(NODES)
+    }
