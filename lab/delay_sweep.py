@@ -50,7 +50,7 @@ from lab.closed_loop import (
 from lab.experiment import Provenance, cell, spread
 from lab.harness import Interrupted, TomlValue
 from lab.plant import BallBeamParams
-from lab.real_runs import RealOutcome, run_real_batches, write_plant_file
+from lab.real_runs import RealOutcome, comma_names, run_real_batches, say, write_plant_file
 from lab.robustness import AFTER_STEP_S, R0_M, STEP_M, SUBSTEP_S, step_time_s
 from lab.scenario import (
     END_MARGIN_M,
@@ -638,27 +638,19 @@ def write_figure(points: Sequence[Point], sweep: Sweep, out: Path) -> Path:
 # --- the command ------------------------------------------------------------------------
 
 
-def _say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
-
-
-def _names(text: str | None) -> list[str] | None:
-    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
-
-
 def run_delay(args: argparse.Namespace) -> int:
     """``dpccs experiment delay``; the exit status (docs/experiments.md)."""
     try:
         profiles = select_profiles(
-            _names(args.profiles),
+            comma_names(args.profiles),
             args.profile_file,
             QUICK_JITTER_PROFILES if args.quick else JITTER_PROFILES,
         )
-        tunings = tuple(_names(args.tunings) or DEFAULT_TUNINGS)
+        tunings = tuple(comma_names(args.tunings) or DEFAULT_TUNINGS)
         for name in tunings:
             named(name)
         delays = (
-            tuple(int(d) for d in _names(args.delays) or ())
+            tuple(int(d) for d in comma_names(args.delays) or ())
             if args.delays
             else (QUICK_DELAY_TICKS if args.quick else DELAY_TICKS)
         )
@@ -677,11 +669,11 @@ def run_delay(args: argparse.Namespace) -> int:
     command = " ".join(["dpccs experiment delay", *args.argv])
     provenance = Provenance.start(command)
     out.mkdir(parents=True, exist_ok=True)
-    _say(f"{command}: real processes for {real_seeds} seed(s)")
+    say(f"{command}: real processes for {real_seeds} seed(s)")
     failures: list[str] = []
     real: list[str] = []
     try:
-        points = run_sweep(sweep, _say)
+        points = run_sweep(sweep, say)
         chosen = [(d, p) for d, p in REAL_POINTS if d in delays]
         if real_seeds and chosen:
             plans, of_node = real_plans(chosen, real_seeds, out, named(tunings[0]))
@@ -707,5 +699,5 @@ def run_delay(args: argparse.Namespace) -> int:
         "failures": failures,
     }
     (out / "results.json").write_text(json.dumps(jsonable(payload), indent=1) + "\n")
-    _say(f"wrote {out / 'results.md'}, {out / 'results.json'}, {figures[0]}")
+    say(f"wrote {out / 'results.md'}, {out / 'results.json'}, {figures[0]}")
     return EXIT_PROCESS if failures else EXIT_OK

@@ -111,3 +111,13 @@ def run_real_batches(
             failures.append(f"{plan.out_dir.name}: {err}")
             print(f"{name}: batch {plan.out_dir.name} FAILED: {err}", file=sys.stderr, flush=True)
     return outcomes, failures
+
+
+def say(line: str) -> None:
+    """A progress line of an experiment, on stderr."""
+    print(line, file=sys.stderr, flush=True)
+
+
+def comma_names(text: str | None) -> list[str] | None:
+    """``A,B`` of a command-line option as names (None when the option is absent)."""
+    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]

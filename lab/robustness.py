@@ -43,7 +43,7 @@ from lab.experiment import Provenance, cell, spread
 from lab.fake_cloud import WRONG_KINDS
 from lab.harness import Interrupted
 from lab.plant import BallBeamParams
-from lab.real_runs import RealOutcome, run_real_batches, write_plant_file
+from lab.real_runs import RealOutcome, comma_names, run_real_batches, say, write_plant_file
 from lab.scenario import (
     END_MARGIN_M,
     EXIT_CHECK,
@@ -746,26 +746,18 @@ def write_step_figure(
 QUICK_PLANTS = ("noise-0", "noise-1mm", "far-start")
 
 
-def _say(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
-
-
-def _names(text: str | None) -> list[str] | None:
-    return None if text is None else [n.strip() for n in text.split(",") if n.strip()]
-
-
 def run_robustness(args: argparse.Namespace) -> int:
     """``dpccs experiment robustness``; the exit status (docs/experiments.md)."""
     try:
         networks = select_profiles(
-            _names(args.networks),
+            comma_names(args.networks),
             args.profile_file,
             QUICK_NETWORKS if args.quick else DEFAULT_NETWORKS,
         )
-        controllers = tuple(_names(args.controllers) or DEFAULT_CONTROLLERS)
+        controllers = tuple(comma_names(args.controllers) or DEFAULT_CONTROLLERS)
         for name in controllers:
             named(name)
-        plant_names = _names(args.plants) or (
+        plant_names = comma_names(args.plants) or (
             list(QUICK_PLANTS) if args.quick else [p.name for p in PLANTS]
         )
         unknown = [n for n in plant_names if n not in PLANTS_BY_NAME]
@@ -793,10 +785,10 @@ def run_robustness(args: argparse.Namespace) -> int:
     provenance = Provenance.start(command)
     out.mkdir(parents=True, exist_ok=True)
     loops = len(plant_names) * len(networks) * seeds * len(controllers)
-    _say(f"{command}: {loops} loops in-process, real processes for {real_seeds} seed(s)")
+    say(f"{command}: {loops} loops in-process, real processes for {real_seeds} seed(s)")
     failures: list[str] = []
     try:
-        records, steps = run_matrix(matrix, _say)
+        records, steps = run_matrix(matrix, say)
         real: list[RealCell] = []
         chosen = [
             c
@@ -825,7 +817,7 @@ def run_robustness(args: argparse.Namespace) -> int:
         "failures": failures,
     }
     (out / "results.json").write_text(json.dumps(jsonable(payload), indent=1) + "\n")
-    _say(f"wrote {out / 'results.md'}, {out / 'results.json'}, {figures[0]}")
+    say(f"wrote {out / 'results.md'}, {out / 'results.json'}, {figures[0]}")
     if failures:
         return EXIT_PROCESS
     first = [v for v in cells if v.controller == controllers[0]]
