@@ -62,6 +62,7 @@ def write_config(
     columns: int = 100,
     lam: float = 0.01,
     dither: float = 0.01,
+    ddpc_dither: float = 0.0,
     delay_aware: bool = False,
     references: dict[int, float] | None = None,
 ) -> Path:
@@ -88,6 +89,12 @@ def write_config(
                 "columns": columns,
                 "lambda": lam,
                 "dither_rad": dither,
+                "ddpc_dither_rad": ddpc_dither,
+                # The loop these tests were designed on: the paper's sliding window, y
+                # unfiltered (the shipped gate and prefilter are tested in-process and by
+                # the demo and the experiments).
+                "column_gate": False,
+                "prefilter_hz": 0.0,
                 # The product's default is on; the tests opt in where they test it.
                 "delay_aware": delay_aware,
                 "u_min_rad": -0.8,
