@@ -66,6 +66,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cloud_pool.ddpc.batched import BatchedDdpc
 from cloud_pool.ddpc.controller import DdpcController
+from common import defaults
 from lab.lti import closed_loop_data, random_stable_lti
 
 SIZES = ((10, 100), (20, 200), (30, 400), (50, 500))
@@ -160,8 +161,8 @@ def bench_factor_floor(n: int, j: int, calls: int) -> dict:
     return summary(time_steps(step, 0, calls, warmup=5))
 
 
-#: The shipped gate's column age (samples): 600 s at Ts = 20 ms, longer than any run here.
-GATE_MAX_AGE = 30_000
+#: The shipped gate's column age in samples (longer than any run here).
+GATE_MAX_AGE = round(defaults.DDPC_COLUMN_MAX_AGE_S / defaults.SAMPLE_PERIOD_S)
 
 
 def run(args: argparse.Namespace) -> dict:

@@ -287,17 +287,19 @@ class Fleet:
         wanted: dict[GroupKey, list[Configure]] = {}
         for cmd in commands:
             wanted.setdefault(group_key(cmd.params), []).append(cmd)
-        loads: list[tuple[_Node, list[tuple[float, float]], Configure]] = []
+        loads: list[
+            tuple[_Node, list[tuple[float, float]], list[tuple[float, float]], Configure]
+        ] = []
         for key, cmds in wanted.items():
             slots = self._allocate(key, cmds[0].params, len(cmds))
             for cmd, (block, slot) in zip(cmds, slots, strict=True):
                 node = _Node(cmd.node_id, cmd.params, block, slot)
                 self._nodes[cmd.node_id] = node
                 rows = clean_history(cmd.history, node.window, node.policy.params.max_gap)
-                loads.append((node, rows, cmd))
-        filtered = {id(node): [node.row(u, y) for u, y in rows] for node, rows, _ in loads}
-        self._load([(node, filtered[id(node)]) for node, _, _ in loads])
-        for node, rows, cmd in loads:
+                # The window's rows go through the node's prefilter, in time order.
+                loads.append((node, rows, [node.row(u, y) for u, y in rows], cmd))
+        self._load([(node, window_rows) for node, _, window_rows, _ in loads])
+        for node, rows, window_rows, cmd in loads:
             if not cmd.history:
                 continue
             node.count = len(rows)
@@ -305,7 +307,7 @@ class Fleet:
             node.answered_k = node.last_k
             if rows:
                 node.last_u, node.last_y = rows[-1]
-                node.last_yf = filtered[id(node)][-1][1]
+                node.last_yf = window_rows[-1][1]
                 node.pid.track(node.last_u, node.reference, node.last_yf)
             # The edge was in DDPC: resume it at once, no new blend.
             node.policy.restore(cmd.mode, window_full=node.count == node.window)

@@ -759,7 +759,8 @@ class NodeConfig:
         default=defaults.DDPC_PREFILTER_HZ,
         metadata=meta(
             Float(0.0, math.inf),
-            "Cut-off of the low-pass on y before the DDPC window and w_p (Hz; 0: off); "
+            "Cut-off of the low-pass on y before the DDPC window, w_p and the bootstrap PID "
+            "(Hz; 0: off); "
             "below the Nyquist frequency 1 / (2 sample_period_s).",
         ),
     )

@@ -400,7 +400,7 @@ def _trace(loop: _Loop) -> LoopTrace:
         end_contacts=loop.plant.end_stop_hits,
         closest_to_end_m=loop.closest,
         first_ddpc_s=loop.first_ddpc_s,
-        guard_entries=getattr(counters, "guard_entries", 0),
+        guard_entries=counters.guard_entries,
         fallback_entries=counters.fallback_entries,
     )
 

@@ -6,7 +6,9 @@ it computes. A second-order Butterworth low-pass well above the loop's bandwidth
 8 Hz against the ball loop's ~1 Hz, with Ts = 20 ms) takes most of that noise out while
 passing the transients. The filter is part of what the data show: the predictor identifies the
 map from ``u`` to the *filtered* output, so nothing else has to know about it. Its DC gain is
-1, so the reference is tracked unchanged. The bootstrap PID reads the raw ``y``.
+1, so the reference is tracked unchanged. The bootstrap PID reads the filtered ``y`` too:
+its derivative would turn raw noise into input noise correlated with the output noise in the
+window, the closed-loop bias of least squares (docs/ddpc.md, "A real sensor").
 
 Pure: one instance per node, state in four floats.
 """
